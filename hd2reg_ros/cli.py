@@ -1,0 +1,154 @@
+"""``hd2reg`` command line: synth, bag, odometry.
+
+Heavy libraries (open3d, torch, rosbags) are imported inside the subcommands so ``hd2reg --help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _registrar(config):
+    backend = config.registration.backend
+    if backend == "fpfh":
+        from .registration.fpfh import FpfhRegistrar
+
+        return FpfhRegistrar(config)
+    raise ValueError(f"unknown registration backend {backend!r}")
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from .data.synthetic.world import generate_sequence
+
+    seq_dir = generate_sequence(args.out, frames=args.frames, seed=args.seed, sequence=args.sequence,
+                                sensor=args.sensor, style=args.style, flat_ground=args.flat_ground,
+                                progress=not args.quiet)
+    print(seq_dir)
+    return 0
+
+
+def cmd_bag(args: argparse.Namespace) -> int:
+    from .data.bag import write_bag
+    from .data.kitti import KittiSequence
+    from .geometry.se3 import invert, make_transform
+
+    seq = KittiSequence(Path(args.seq_dir))
+    if len(seq) == 0:
+        raise SystemExit(f"{args.seq_dir}: no scans found")
+    T_base_lidar = make_transform(np.eye(3), [0.0, 0.0, args.lidar_height])
+    clouds = ((int(seq.times_ns[i]), *seq.scan(i)) for i in range(len(seq)))
+    odometry = None
+    if seq.poses_lidar is not None:
+        # Ground truth of the base frame in an odom frame that coincides with the base at the first scan.
+        odometry = [(int(t), T_base_lidar @ P @ invert(T_base_lidar))
+                    for t, P in zip(seq.times_ns, seq.poses_lidar)]
+    path = write_bag(args.out, clouds, frame_id=args.frame_id, topic=args.topic, storage=args.storage,
+                     odometry=odometry, T_base_lidar=T_base_lidar)
+    print(path)
+    return 0
+
+
+def cmd_odometry(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .data.sequence_source import open_sequence
+    from .eval.odometry_report import format_metrics_table, write_odometry_outputs
+    from .geometry.se3 import invert
+    from .odometry import Odometry, run_sequence
+
+    config = load_config(args.config)
+    overrides = {"registration.backend": args.backend}
+    if args.step is not None:
+        overrides["odometry.step"] = args.step
+    config = config.with_overrides(overrides)
+    step = config.odometry.step
+    source = open_sequence(args.input, args.topic)
+    for note in source.notes:
+        print(f"note: {note}", file=sys.stderr)
+    n_used = (source.n_frames + step - 1) // step
+    if args.max_frames:
+        n_used = min(n_used, args.max_frames)
+    frames = source.frames(step)
+    if args.max_frames:
+        frames = (f for i, f in zip(range(args.max_frames), frames))
+
+    odom = Odometry(_registrar(config), config)
+    run = run_sequence(odom, frames, total=n_used, progress=not args.quiet)
+    for index, reason in run.rejected:
+        print(f"frame {index * step}: rejected ({reason})", file=sys.stderr)
+    gt = None
+    if source.gt_poses_lidar is not None:
+        gt_all = source.gt_poses_lidar[::step][: n_used]
+        gt = gt_all[run.kept]
+        gt = invert(gt[0]) @ gt if len(gt) else gt  # origin at the first kept frame, like the estimate
+    metrics = write_odometry_outputs(args.out, run.stamps_ns, run.poses, gt, source.Tr, run.frame_ms,
+                                     extra={"backend": config.registration.backend, "step": step,
+                                            "input": str(source.path), "input_frames": n_used,
+                                            "status_counts": run.status_counts()})
+    print(format_metrics_table(metrics))
+    print(f"wrote {Path(args.out).resolve()}/{{poses_kitti.txt, poses_tum.txt, metrics.json, trajectory.png}}")
+    return 0
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    from .config import Config, flatten
+
+    print(json.dumps(flatten(Config()), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hd2reg", description="HD2Reg LiDAR registration: data, odometry, evaluation")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("synth", help="generate a synthetic LiDAR sequence in the KITTI odometry layout")
+    s.add_argument("out", help="root folder; writes OUT/sequences/NN/... and OUT/poses/NN.txt")
+    s.add_argument("--frames", type=int, default=100)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--sequence", default="00")
+    s.add_argument("--sensor", choices=["hdl64", "vlp32", "vlp16"], default="hdl64")
+    s.add_argument("--style", choices=["urban", "suburban", "road"], default="urban")
+    s.add_argument("--flat-ground", action="store_true", help="perfectly flat ground (harder for local methods)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_synth)
+
+    b = sub.add_parser("bag", help="write a KITTI-layout sequence as a ROS 2 bag (PointCloud2 + GT odometry)")
+    b.add_argument("seq_dir", help="a KITTI sequence folder, e.g. OUT/sequences/00")
+    b.add_argument("out", help="bag directory to create")
+    b.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    b.add_argument("--topic", default="/points")
+    b.add_argument("--frame-id", default="velodyne")
+    b.add_argument("--lidar-height", type=float, default=1.73, help="LiDAR above base_link [m] for /tf_static")
+    b.set_defaults(func=cmd_bag)
+
+    o = sub.add_parser("odometry", help="offline odometry over a KITTI sequence folder or a ROS 2 bag")
+    o.add_argument("input", help="KITTI sequence folder or ROS 2 bag")
+    o.add_argument("--out", required=True, help="output folder for poses, metrics.json, trajectory.png")
+    o.add_argument("--backend", choices=["fpfh"], default="fpfh")
+    o.add_argument("--step", type=int, default=None, help="register every K-th frame (default: config)")
+    o.add_argument("--config", default=None, help="YAML configuration (plain or ROS parameter layout)")
+    o.add_argument("--topic", default=None, help="PointCloud2 topic of a bag (auto-detected when unique)")
+    o.add_argument("--max-frames", type=int, default=0, help="stop after this many registered frames")
+    o.add_argument("--quiet", action="store_true")
+    o.set_defaults(func=cmd_odometry)
+
+    c = sub.add_parser("config", help="print every configuration key with its default")
+    c.set_defaults(func=cmd_config)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        print(f"hd2reg {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""The one typed configuration schema (pydantic), by concern, as KISS-ICP does.
+
+The same models feed the CLI (``--config file.yaml``), the ROS node (one declared parameter per leaf, named
+``group.key``) and the YAML files in ``config/``. Unknown keys are rejected, not ignored, so a typo in a YAML file
+is an error with the key's name rather than a silently unused setting.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class PreprocessConfig(_Section):
+    """Cleaning applied to every incoming cloud, in the sensor frame, before registration."""
+
+    min_range: float = Field(1.0, ge=0.0, description="drop points closer than this to the sensor [m] (ego vehicle)")
+    max_range: float = Field(100.0, gt=0.0, description="drop points farther than this [m]")
+    max_points: int = Field(0, ge=0, description="random cap on points after cropping (0 = no cap)")
+    min_points: int = Field(200, ge=3, description="fewer points than this after cleaning: reject the frame")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "PreprocessConfig":
+        if self.max_range <= self.min_range:
+            raise ValueError(f"max_range ({self.max_range}) must exceed min_range ({self.min_range})")
+        return self
+
+
+class FpfhConfig(_Section):
+    """Classical baseline: Open3D FPFH + feature RANSAC, then point-to-plane ICP."""
+
+    voxel_size: float = Field(0.5, gt=0.0, description="voxel for FPFH features and RANSAC [m]")
+    normal_radius: float = Field(1.0, gt=0.0, description="normal estimation radius [m]")
+    feature_radius: float = Field(2.5, gt=0.0, description="FPFH radius [m]")
+    ransac_distance: float = Field(0.75, gt=0.0, description="RANSAC inlier distance [m]")
+    ransac_max_iterations: int = Field(100_000, ge=1000, description="RANSAC iteration cap")
+    ransac_confidence: float = Field(0.999, gt=0.0, lt=1.0, description="RANSAC stop confidence")
+    mutual_filter: bool = Field(True, description="keep only mutual nearest FPFH matches")
+    icp_voxel_size: float = Field(0.3, gt=0.0, description="voxel for the ICP refinement [m]")
+    icp_distance: float = Field(1.0, gt=0.0, description="ICP max correspondence distance [m]")
+    icp_max_iterations: int = Field(50, ge=1, description="ICP iteration cap")
+    min_fitness: float = Field(0.2, ge=0.0, le=1.0,
+                               description="ICP fitness (inlier fraction of source) below this is a failure")
+
+
+class OdometryConfig(_Section):
+    """Consecutive-frame odometry: validation against a constant-velocity prior, and bridging of rejected frames."""
+
+    step: int = Field(1, ge=1, description="register every K-th frame")
+    max_translation_m: float = Field(5.0, gt=0.0, description="per registered step, larger motion is implausible [m]")
+    max_rotation_deg: float = Field(20.0, gt=0.0, description="per registered step, larger rotation is implausible")
+    max_prior_deviation_m: float = Field(2.0, gt=0.0,
+                                         description="reject results farther than this from the motion prior [m]")
+    max_bridged_frames: int = Field(3, ge=0,
+                                    description="consecutive rejected frames bridged by the motion prior before "
+                                                "the odometry reports itself lost")
+    use_prior_as_initial_guess: bool = Field(True, description="also refine from the motion prior and keep the "
+                                                               "better-supported of the two results")
+
+
+class RegistrationConfig(_Section):
+    backend: Literal["fpfh"] = Field("fpfh", description="registration engine")
+    seed: int = Field(0, ge=0, description="seed of every random choice (RANSAC sampling)")
+    threads: int = Field(0, ge=0, description="CPU threads for neighbour searches (0 = all)")
+
+
+class Config(_Section):
+    """Root of the schema."""
+
+    preprocess: PreprocessConfig = PreprocessConfig()
+    registration: RegistrationConfig = RegistrationConfig()
+    fpfh: FpfhConfig = FpfhConfig()
+    odometry: OdometryConfig = OdometryConfig()
+
+    def with_overrides(self, flat: dict[str, Any]) -> "Config":
+        """Return a copy with ``{"group.key": value}`` overrides applied and validated."""
+        data = self.model_dump()
+        for dotted, value in flat.items():
+            group, _, key = dotted.partition(".")
+            if group not in data or key not in data[group]:
+                raise KeyError(f"unknown configuration key {dotted!r}")
+            data[group][key] = value
+        return Config.model_validate(data)
+
+
+def flatten(config: BaseModel, prefix: str = "") -> dict[str, Any]:
+    """``{"group.key": value}`` for every leaf of the schema (the ROS parameter names)."""
+    out: dict[str, Any] = {}
+    for name in type(config).model_fields:
+        value = getattr(config, name)
+        key = f"{prefix}{name}"
+        if isinstance(value, BaseModel):
+            out.update(flatten(value, key + "."))
+        else:
+            out[key] = value
+    return out
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load a YAML file (``safe_load``) into the schema; ``None`` gives the defaults.
+
+    Accepts either the plain nested layout (``fpfh: {voxel_size: 0.5}``) or the ROS parameter-file layout
+    (``register_node: {ros__parameters: {...}}``) so one file serves the CLI and the node.
+    """
+    if path is None:
+        return Config()
+    with open(path, encoding="utf-8") as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: top level must be a mapping")
+    for node_section in data.values():
+        if isinstance(node_section, dict) and "ros__parameters" in node_section:
+            data = node_section["ros__parameters"] or {}
+            break
+    return Config.model_validate(data)

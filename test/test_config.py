@@ -1,0 +1,43 @@
+"""The one configuration schema: defaults, validation, YAML layouts, overrides."""
+
+import pytest
+import yaml
+from pydantic import ValidationError
+
+from hd2reg_ros.config import Config, flatten, load_config
+
+
+def test_defaults_flatten_to_dotted_names():
+    flat = flatten(Config())
+    assert flat["fpfh.voxel_size"] == 0.5
+    assert flat["odometry.step"] == 1
+    assert all("." in k for k in flat)
+
+
+def test_unknown_and_invalid_keys_are_rejected(tmp_path):
+    with pytest.raises(ValidationError, match="voxel"):
+        Config.model_validate({"fpfh": {"voxel": 1.0}})
+    with pytest.raises(ValidationError):
+        Config.model_validate({"preprocess": {"min_range": 50.0, "max_range": 10.0}})
+    with pytest.raises(ValidationError):
+        Config.model_validate({"odometry": {"step": 0}})
+    with pytest.raises(KeyError):
+        Config().with_overrides({"odometry.nope": 1})
+
+
+def test_yaml_plain_and_ros_layouts(tmp_path):
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(yaml.safe_dump({"fpfh": {"voxel_size": 0.7}, "odometry": {"step": 3}}))
+    ros = tmp_path / "ros.yaml"
+    ros.write_text(yaml.safe_dump({"register_node": {"ros__parameters": {"fpfh": {"voxel_size": 0.7}}}}))
+    assert load_config(plain).fpfh.voxel_size == 0.7
+    assert load_config(plain).odometry.step == 3
+    assert load_config(ros).fpfh.voxel_size == 0.7
+    assert load_config(None) == Config()
+
+
+def test_overrides_are_validated():
+    c = Config().with_overrides({"odometry.step": 5})
+    assert c.odometry.step == 5
+    with pytest.raises(ValidationError):
+        Config().with_overrides({"odometry.step": -1})
