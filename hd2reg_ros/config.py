@@ -71,6 +71,34 @@ class RegistrationConfig(_Section):
     threads: int = Field(0, ge=0, description="CPU threads for neighbour searches (0 = all)")
 
 
+class NodeConfig(_Section):
+    """ROS 2 adapter: topics, QoS, frames, queueing. Read by ``ros/`` only; the core ignores it."""
+
+    mode: Literal["consecutive"] = Field("consecutive", description="consecutive frames of one LiDAR")
+    input_topic: str = Field("points", min_length=1, description="PointCloud2 input (consecutive mode)")
+    odom_topic: str = Field("odom", min_length=1, description="nav_msgs/Odometry output")
+    transform_topic: str = Field("~/transform", min_length=1,
+                                 description="TransformStamped of each registration (previous scan <- current)")
+    odom_frame: str = Field("odom", min_length=1, description="fixed frame of the odometry")
+    base_frame: str = Field("base_link", description="moving frame; empty = the cloud's own frame")
+    extrinsic_base_lidar: list[float] = Field(
+        default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        description="T_base_lidar as x y z qx qy qz qw (used when base_frame differs from the cloud frame)")
+    publish_tf: bool = Field(True, description="broadcast odom_frame -> base_frame on /tf (needs tf2_msgs)")
+    qos_reliability: Literal["best_effort", "reliable"] = Field("best_effort", description="input QoS reliability")
+    qos_depth: int = Field(5, ge=1, le=1000, description="input QoS history depth")
+    queue_size: int = Field(4, ge=1, le=1000, description="bounded work queue between callback and worker")
+    offline: bool = Field(False, description="never drop frames (block the callback instead of dropping the oldest)")
+    position_covariance_floor: float = Field(1e-4, gt=0.0, description="minimum position variance [m^2]")
+    orientation_covariance_floor: float = Field(1e-6, gt=0.0, description="minimum orientation variance [rad^2]")
+
+    @model_validator(mode="after")
+    def _extrinsic(self) -> "NodeConfig":
+        if len(self.extrinsic_base_lidar) != 7:
+            raise ValueError("extrinsic_base_lidar needs 7 numbers: x y z qx qy qz qw")
+        return self
+
+
 class Config(_Section):
     """Root of the schema."""
 
@@ -78,6 +106,7 @@ class Config(_Section):
     registration: RegistrationConfig = RegistrationConfig()
     fpfh: FpfhConfig = FpfhConfig()
     odometry: OdometryConfig = OdometryConfig()
+    node: NodeConfig = NodeConfig()
 
     def with_overrides(self, flat: dict[str, Any]) -> "Config":
         """Return a copy with ``{"group.key": value}`` overrides applied and validated."""
@@ -88,6 +117,19 @@ class Config(_Section):
                 raise KeyError(f"unknown configuration key {dotted!r}")
             data[group][key] = value
         return Config.model_validate(data)
+
+
+def describe(model: type[BaseModel] | None = None, prefix: str = "") -> dict[str, str]:
+    """``{"group.key": description}`` for every leaf (the ROS parameter descriptors)."""
+    model = model or Config
+    out: dict[str, str] = {}
+    for name, info in model.model_fields.items():
+        ann = info.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            out.update(describe(ann, f"{prefix}{name}."))
+        else:
+            out[f"{prefix}{name}"] = info.description or ""
+    return out
 
 
 def flatten(config: BaseModel, prefix: str = "") -> dict[str, Any]:

@@ -41,3 +41,11 @@ def test_overrides_are_validated():
     assert c.odometry.step == 5
     with pytest.raises(ValidationError):
         Config().with_overrides({"odometry.step": -1})
+
+
+def test_shipped_yaml_matches_the_schema():
+    from pathlib import Path
+
+    for path in (Path(__file__).resolve().parents[1] / "config").glob("*.yaml"):
+        load_config(path)  # unknown keys or bad values raise
+    assert load_config(Path(__file__).resolve().parents[1] / "config" / "register_node.yaml") == Config()

@@ -1,0 +1,287 @@
+"""``register_node``: consecutive LiDAR frames in, odometry out, with the registration in a worker thread.
+
+Thin over the core: the subscription callback only decodes, validates and enqueues; one worker thread runs
+``Odometry.add`` and publishes. The ROS side spins a SingleThreadedExecutor (the MultiThreadedExecutor's latency is
+erratic on this stack, see docs). Every parameter is declared from the core schema (``hd2reg_ros.config``), named
+``group.key``, so the YAML in ``config/`` is the same file the CLI reads.
+
+Frames and stamps:
+- ``odom`` (nav_msgs/Odometry): header.frame_id = ``node.odom_frame``, child = ``node.base_frame`` (or the cloud's
+  frame when empty), pose of the base in odom, twist in the child frame from the last motion and stamp difference.
+- ``~/transform`` (TransformStamped): the frame-to-frame registration, parent = the previous scan, child = the
+  current scan (``T_prev_curr``), both in the LiDAR frame; header.frame_id carries the cloud frame id with suffix
+  ``_prev`` so parent and child differ.
+- Outputs carry the input cloud's header stamp, never ``now()``.
+"""
+
+from __future__ import annotations
+
+import queue
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import TransformStamped
+from nav_msgs.msg import Odometry as OdometryMsg
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import PointCloud2
+
+from ..config import Config, describe, flatten
+from ..data.pointcloud2 import PointCloud2Error, decode_msg
+from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
+from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep
+from ..registration.fpfh import FpfhRegistrar
+
+try:  # tf2_msgs has no wheel here; broadcast TF only where a ROS install provides it.
+    from tf2_msgs.msg import TFMessage
+except ImportError:  # pragma: no cover - depends on the environment
+    TFMessage = None
+
+# Parameters that change the pipeline's structure: read once at start-up.
+READ_ONLY_PREFIXES = ("node.", "registration.backend")
+
+
+@dataclass
+class _Frame:
+    stamp_ns: int
+    frame_id: str
+    xyz: np.ndarray
+
+
+def stamp_to_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int, msg_stamp) -> None:
+    msg_stamp.sec, msg_stamp.nanosec = divmod(int(ns), 1_000_000_000)
+
+
+def covariance_from_information(information: np.ndarray | None, rmse: float, pos_floor: float,
+                                rot_floor: float) -> np.ndarray:
+    """Row-major 6x6 (x, y, z, rotX, rotY, rotZ) covariance: rmse^2 * inv(H), floored, symmetric PSD.
+
+    information: (6, 6) in (rx, ry, rz, tx, ty, tz) order from the registration, or None (floors on the diagonal).
+    """
+    cov = np.diag([pos_floor] * 3 + [rot_floor] * 3)
+    if information is None or not np.all(np.isfinite(information)):
+        return cov
+    sigma2 = rmse ** 2 if np.isfinite(rmse) and rmse > 0 else 1.0
+    try:
+        c = sigma2 * np.linalg.inv(information)
+    except np.linalg.LinAlgError:
+        return cov
+    order = [3, 4, 5, 0, 1, 2]  # to (tx, ty, tz, rx, ry, rz)
+    c = c[np.ix_(order, order)]
+    c = 0.5 * (c + c.T)
+    w, V = np.linalg.eigh(c)
+    c = (V * np.clip(w, 0.0, None)) @ V.T
+    return c + cov
+
+
+class RegisterNode(Node):
+    """Consecutive-frame HD2Reg/FPFH odometry node."""
+
+    def __init__(self, **kwargs):
+        super().__init__("register_node", **kwargs)
+        self._declare_parameters()
+        self.config = self._read_config()
+        nc = self.config.node
+        self.odometry = Odometry(FpfhRegistrar(self.config), self.config)
+        self.T_base_lidar = transform_from_pose(nc.extrinsic_base_lidar[:3], nc.extrinsic_base_lidar[3:])
+        self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0}
+        self.reject_reasons: dict[str, int] = {}
+        self._queue: queue.Queue[_Frame] = queue.Queue(maxsize=nc.queue_size)
+        self._stop = threading.Event()
+        self._prev: tuple[int, np.ndarray] | None = None  # (stamp_ns, T_odom_base)
+
+        reliability = ReliabilityPolicy.RELIABLE if nc.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nc.qos_depth, reliability=reliability,
+                         durability=DurabilityPolicy.VOLATILE)
+        self.sub = self.create_subscription(PointCloud2, nc.input_topic, self._on_cloud, qos)
+        self.pub_odom = self.create_publisher(OdometryMsg, nc.odom_topic, 10)
+        self.pub_tf_step = self.create_publisher(TransformStamped, nc.transform_topic, 10)
+        self.pub_tf = self.create_publisher(TFMessage, "/tf", 100) if (TFMessage and nc.publish_tf) else None
+        if nc.publish_tf and TFMessage is None:
+            self.get_logger().warning("tf2_msgs is not importable: odometry is not broadcast on /tf")
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._worker = threading.Thread(target=self._work, name="hd2reg-worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"listening on {self.sub.topic_name}, publishing {self.pub_odom.topic_name} "
+                               f"({nc.odom_frame} -> {nc.base_frame or '<cloud frame>'})")
+
+    # --- parameters -------------------------------------------------------------------------------------------
+    def _declare_parameters(self) -> None:
+        defaults, docs = flatten(Config()), describe()
+        for name, value in defaults.items():
+            read_only = name.startswith(READ_ONLY_PREFIXES)
+            descriptor = ParameterDescriptor(description=docs[name], read_only=read_only)
+            if isinstance(value, list):
+                self.declare_parameter(name, [float(v) for v in value], descriptor)
+            else:
+                self.declare_parameter(name, value, descriptor)
+
+    def _read_config(self, overrides: dict | None = None) -> Config:
+        flat = {name: self.get_parameter(name).value for name in flatten(Config())}
+        flat.update(overrides or {})
+        return Config().with_overrides({k: (list(v) if isinstance(v, (tuple, np.ndarray)) else v)
+                                        for k, v in flat.items()})
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in params}
+        try:
+            new = self._read_config(changes)
+        except (ValueError, KeyError) as e:
+            return SetParametersResult(successful=False, reason=str(e))
+        # Registration, preprocessing and odometry knobs are plain values read per frame: swap the config in.
+        self.config = new
+        self.odometry.config = new
+        self.odometry.registrar.config = new
+        return SetParametersResult(successful=True)
+
+    # --- input side (executor thread) ---------------------------------------------------------------------------
+    def _reject(self, reason: str) -> None:
+        self.counters["rejected"] += 1
+        key = reason.split(" (")[0]
+        self.reject_reasons[key] = self.reject_reasons.get(key, 0) + 1
+        self.get_logger().warning(f"cloud rejected: {reason}", throttle_duration_sec=1.0)
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        self.counters["received"] += 1
+        try:
+            cloud = decode_msg(msg)
+        except PointCloud2Error as e:
+            self._reject(f"malformed PointCloud2 ({e})")
+            return
+        frame = _Frame(stamp_to_ns(msg.header.stamp), msg.header.frame_id, cloud.xyz)
+        if self.config.node.offline:
+            while not self._stop.is_set():
+                try:
+                    self._queue.put(frame, timeout=0.1)
+                    return
+                except queue.Full:
+                    continue
+            return
+        while True:  # live: drop the oldest queued frame, never the newest
+            try:
+                self._queue.put_nowait(frame)
+                return
+            except queue.Full:
+                try:
+                    self._queue.get_nowait()
+                    self.counters["dropped"] += 1
+                except queue.Empty:
+                    pass
+
+    # --- worker thread ----------------------------------------------------------------------------------------
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                frame = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                step = self.odometry.add(frame.stamp_ns, frame.xyz)
+            except Exception as e:  # a bug must not kill the worker silently: count it and go on
+                self._reject(f"internal error ({type(e).__name__}: {e})")
+                continue
+            self.counters["processed"] += 1
+            if step.status == REJECTED:
+                self._reject(step.reason)
+                continue
+            if step.status == LOST:
+                self.get_logger().error(f"odometry lost: {step.reason}", throttle_duration_sec=1.0)
+            elif step.status != OK and step.reason:
+                self.get_logger().warning(f"frame {step.status}: {step.reason}", throttle_duration_sec=1.0)
+            self._publish(frame, step)
+
+    def _publish(self, frame: _Frame, step: OdometryStep) -> None:
+        nc = self.config.node
+        child = nc.base_frame or frame.frame_id
+        T_lidar = self.T_base_lidar if nc.base_frame else np.eye(4)
+        T_odom_base = T_lidar @ step.T_world_frame @ invert(T_lidar)
+        t, q = pose_from_transform(T_odom_base)
+
+        odom = OdometryMsg()
+        ns_to_stamp(frame.stamp_ns, odom.header.stamp)
+        odom.header.frame_id = nc.odom_frame
+        odom.child_frame_id = child
+        odom.pose.pose.position.x, odom.pose.pose.position.y, odom.pose.pose.position.z = map(float, t)
+        o = odom.pose.pose.orientation
+        o.x, o.y, o.z, o.w = map(float, q)
+        result = step.result
+        cov = covariance_from_information(result.information if result else None,
+                                          result.inlier_rmse if result else float("nan"),
+                                          nc.position_covariance_floor, nc.orientation_covariance_floor)
+        if step.status != OK:  # bridged/lost poses are predictions: say so through a large covariance
+            cov = cov + np.eye(6)
+        odom.pose.covariance = [float(v) for v in cov.reshape(-1)]
+        if self._prev is not None and frame.stamp_ns > self._prev[0]:
+            dt = (frame.stamp_ns - self._prev[0]) * 1e-9
+            delta = invert(self._prev[1]) @ T_odom_base  # motion expressed in the child frame
+            v = delta[:3, 3] / dt
+            w = Rotation.from_matrix(delta[:3, :3]).as_rotvec() / dt
+            tw = odom.twist.twist
+            tw.linear.x, tw.linear.y, tw.linear.z = map(float, v)
+            tw.angular.x, tw.angular.y, tw.angular.z = map(float, w)
+        self._prev = (frame.stamp_ns, T_odom_base)
+        self.pub_odom.publish(odom)
+
+        rel = TransformStamped()
+        ns_to_stamp(frame.stamp_ns, rel.header.stamp)
+        rel.header.frame_id = f"{frame.frame_id}_prev"
+        rel.child_frame_id = frame.frame_id
+        _fill_transform(rel, step.T_prev_curr)
+        self.pub_tf_step.publish(rel)
+
+        if self.pub_tf is not None:
+            tf = TransformStamped()
+            tf.header = odom.header
+            tf.child_frame_id = child
+            _fill_transform(tf, T_odom_base)
+            self.pub_tf.publish(TFMessage(transforms=[tf]))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=2.0)
+
+
+def _fill_transform(msg: TransformStamped, T: np.ndarray) -> None:
+    t, q = pose_from_transform(T)
+    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = map(float, t)
+    r = msg.transform.rotation
+    r.x, r.y, r.z, r.w = map(float, q)
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    try:
+        node = RegisterNode()
+    except Exception as e:  # invalid parameters: say which, exit non-zero
+        print(f"register_node: {e}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.stop()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
