@@ -1,0 +1,1 @@
+"""HD2Reg network, its building blocks and its training losses."""
