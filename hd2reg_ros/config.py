@@ -65,6 +65,41 @@ class OdometryConfig(_Section):
                                                                "better-supported of the two results")
 
 
+class ModelConfig(_Section):
+    """HD2Reg network (KPConv-FCN + overlap attention + two descriptor levels). Presets: ``lidar``, ``indoor``.
+
+    Widths follow the reference's block list from one knob, ``first_feats_dim`` f: encoder widths f/2, f, 2f, 4f,
+    8f (the reference: f = 128 indoor, 256 KITTI); ``gnn_feats_dim`` is the attention width (reference 256).
+    """
+
+    name: Literal["lidar", "indoor"] = Field("lidar", description="named preset the values came from")
+    num_layers: int = Field(4, ge=2, le=6, description="pyramid layers")
+    first_voxel: float = Field(0.3, gt=0.0, description="layer-0 voxel dl_0 [m]; the input is voxelised to it")
+    conv_radius: float = Field(4.25, gt=0.0, description="KPConv radius r_l = conv_radius * dl_l")
+    kp_extent: float = Field(2.0, gt=0.0, description="kernel influence extent sigma_l = kp_extent * dl_l")
+    num_kernel_points: int = Field(15, ge=2, description="kernel points (one at the centre)")
+    first_feats_dim: int = Field(32, ge=8, description="width knob f of the encoder (light default 32)")
+    final_feats_dim: int = Field(32, ge=4, description="F^L and F^H descriptor dimension")
+    gnn_feats_dim: int = Field(64, ge=8, description="overlap-attention width")
+    dgcnn_k: int = Field(10, ge=1, description="kNN of the self (EdgeConv) layers")
+    num_heads: int = Field(4, ge=1, description="heads of the cross-attention")
+    norm: Literal["instance", "batch"] = Field("instance", description="normalisation of the KPConv blocks")
+    kernel_seed: int = Field(0, ge=0, description="seed of the kernel point rotations")
+    neighbor_limits: list[int] = Field(default_factory=list,
+                                       description="per-layer neighbour caps (calibrated from data, stored "
+                                                   "with the model; empty = not calibrated yet)")
+
+    @classmethod
+    def lidar(cls, **overrides: Any) -> "ModelConfig":
+        return cls(**{"name": "lidar", "first_voxel": 0.3, "conv_radius": 4.25, "first_feats_dim": 32,
+                      "gnn_feats_dim": 64, **overrides})
+
+    @classmethod
+    def indoor(cls, **overrides: Any) -> "ModelConfig":
+        return cls(**{"name": "indoor", "first_voxel": 0.025, "conv_radius": 2.5, "first_feats_dim": 128,
+                      "gnn_feats_dim": 256, **overrides})
+
+
 class RegistrationConfig(_Section):
     backend: Literal["fpfh"] = Field("fpfh", description="registration engine")
     seed: int = Field(0, ge=0, description="seed of every random choice (RANSAC sampling)")

@@ -1,0 +1,133 @@
+"""A seeded synthetic LiDAR world and KITTI-layout sequence generation.
+
+``SyntheticWorld`` = road centreline + scene + sensor model. Trajectories and scans draw from a generator
+passed in, so a training dataset can sample pairs on the fly; ``generate_sequence`` writes a whole drive in the
+KITTI odometry layout (plus ``synthetic.json``, the recipe to rebuild the world and the world pose of scan 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+from ...geometry.se3 import invert
+from ..kitti import write_kitti_sequence
+from .scene import Scene, build_scene
+from .sensor import SensorModel, get_sensor
+from .trajectory import road_centreline, vehicle_trajectory
+
+METADATA_FILE = "synthetic.json"
+"""Written beside calib.txt by :func:`generate_sequence`."""
+
+_END_MARGIN_M = 40.0  # drives stay this far from the road ends, so the first and last scans see a full scene
+_MAX_SPEED = 15.0
+
+
+class SyntheticWorld:
+    """A static ray-cast world along a random road.
+
+    Args:
+        seed: seeds the road and the scene (nothing else); same arguments -> the same world.
+        style: ``'urban'``, ``'suburban'`` or ``'road'`` (see :mod:`.scene`).
+        sensor: preset name (``'hdl64'``, ``'vlp32'``, ``'vlp16'``) or a :class:`SensorModel`.
+        flat_ground: the plane z = 0 instead of rolling terrain.
+        length_m: road length; a drive of F frames at 10 Hz needs ``length_for_frames(F)``.
+
+    A world pickles as its recipe and rebuilds on load (the ray caster itself cannot be pickled), so it can be
+    handed to data-loader worker processes.
+    """
+
+    def __init__(self, seed: int, style: str = "urban", sensor: str | SensorModel = "hdl64",
+                 flat_ground: bool = False, length_m: float = 500.0) -> None:
+        self.seed = int(seed)
+        self.style = style
+        self.sensor = get_sensor(sensor)
+        self.flat_ground = bool(flat_ground)
+        self.length_m = float(length_m)
+        rng = np.random.default_rng([self.seed, 0])  # world stream, apart from the drives' streams
+        self.path_xy: np.ndarray = road_centreline(rng, self.length_m)
+        self.scene: Scene = build_scene(rng, style, self.path_xy, flat_ground=self.flat_ground)
+
+    @staticmethod
+    def length_for_frames(frames: int, rate_hz: float = 10.0) -> float:
+        """Road length (m) that fits a drive of ``frames`` scans at top speed, plus the end margins."""
+        return float(np.ceil((frames - 1) / rate_hz * _MAX_SPEED + 2.0 * _END_MARGIN_M + 10.0))
+
+    def trajectory(self, frames: int, rng: np.random.Generator,
+                   rate_hz: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+        """A drive along the road: poses (N, 4, 4) T_world_lidar and times_ns (N,) int64 from 0.
+
+        Speed 5-15 m/s, right lane, ground-following pitch/roll (see :func:`.trajectory.vehicle_trajectory`).
+        """
+        return vehicle_trajectory(self.path_xy, frames, rng, self.scene.ground.height, self.scene.ground.gradient,
+                                  rate_hz=rate_hz, speed_range=(5.0, _MAX_SPEED),
+                                  sensor_height=self.sensor.mount_height, end_margin_m=_END_MARGIN_M)
+
+    def scan(self, T_world_lidar: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """One scan from pose (4, 4) T_world_lidar: xyz (N, 3) float64 sensor frame, intensity (N,) float32."""
+        return self.sensor.scan(self.scene, T_world_lidar, rng)
+
+    def metadata(self) -> dict[str, Any]:
+        """JSON-able recipe: ``SyntheticWorld(**meta)`` rebuilds this world."""
+        return {"seed": self.seed, "style": self.style, "sensor": dataclasses.asdict(self.sensor),
+                "flat_ground": self.flat_ground, "length_m": self.length_m}
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, Any]) -> "SyntheticWorld":
+        """Rebuild from :meth:`metadata` (or the ``world`` entry of ``synthetic.json``)."""
+        sensor = meta["sensor"]
+        sensor = SensorModel(**sensor) if isinstance(sensor, dict) else sensor
+        return cls(meta["seed"], meta["style"], sensor, meta["flat_ground"], meta["length_m"])
+
+    def __getstate__(self) -> dict[str, Any]:
+        return self.metadata()
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**{**state, "sensor": SensorModel(**state["sensor"])})
+
+
+def load_world(seq_dir: str | Path) -> tuple[SyntheticWorld, np.ndarray]:
+    """Rebuild the world of a generated sequence: (world, (4, 4) T_world_lidar0).
+
+    World coordinates of a read-back point p of scan i: ``T_world_lidar0 @ poses_lidar[i] @ p``.
+    """
+    meta = json.loads((Path(seq_dir) / METADATA_FILE).read_text(encoding="utf-8"))
+    return SyntheticWorld.from_metadata(meta["world"]), np.array(meta["T_world_lidar0"], dtype=np.float64)
+
+
+def generate_sequence(out_root: str | Path, frames: int = 100, seed: int = 0, sequence: str = "00",
+                      sensor: str | SensorModel = "hdl64", style: str = "urban", flat_ground: bool = False,
+                      progress: bool = True, length_m: float | None = None) -> Path:
+    """Generate a drive and write it as KITTI sequence ``out_root/sequences/<sequence>``; returns that folder.
+
+    Poses are written relative to the first scan (KITTI convention: P_0 = I); ``synthetic.json`` records the
+    world recipe and T_world_lidar0. Deterministic: the same arguments give byte-identical files.
+
+    Args:
+        frames: number of scans at 10 Hz.
+        seed: seeds world, drive and sensor noise.
+        length_m: road length; default :meth:`SyntheticWorld.length_for_frames`.
+        progress: show a tqdm bar on stderr.
+    """
+    world = SyntheticWorld(seed, style=style, sensor=sensor, flat_ground=flat_ground,
+                           length_m=SyntheticWorld.length_for_frames(frames) if length_m is None else length_m)
+    rng = np.random.default_rng([int(seed), 1])  # drive + sensor stream
+    poses_world, times_ns = world.trajectory(frames, rng)
+    T_world_lidar0 = poses_world[0]
+    poses_rel = invert(T_world_lidar0) @ poses_world
+    poses_rel[0] = np.eye(4)  # exactly, not to round-off
+
+    def scans() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        for T in tqdm(poses_world, desc=f"synth {sequence}", unit="scan", disable=not progress):
+            yield world.scan(T, rng)
+
+    seq_dir = write_kitti_sequence(out_root, sequence, scans(), poses_rel, times_ns=times_ns)
+    meta = {"generator": "hd2reg_ros.data.synthetic", "frames": int(frames), "world": world.metadata(),
+            "T_world_lidar0": T_world_lidar0.tolist()}
+    (seq_dir / METADATA_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    return seq_dir

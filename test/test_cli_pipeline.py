@@ -1,0 +1,61 @@
+"""End to end through the CLI: synth -> bag -> odometry (bag and KITTI folder inputs), files and metrics."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hd2reg_ros.cli import main
+from hd2reg_ros.data.bag import count_messages, read_odometry
+from hd2reg_ros.eval.pose_files import read_kitti_poses, read_tum_poses
+
+FRAMES = 8
+KEYS = {"frames", "drift_t_pct", "drift_r_deg_per_100m", "ate_m", "mean_ms", "hz", "backend"}
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    assert main(["synth", str(root / "kitti"), "--frames", str(FRAMES), "--seed", "3", "--sensor", "vlp32",
+                 "--quiet"]) == 0
+    seq = root / "kitti" / "sequences" / "00"
+    assert main(["bag", str(seq), str(root / "bag"), "--storage", "sqlite3"]) == 0
+    return root, seq
+
+
+def test_bag_holds_every_frame_and_ground_truth(sequence):
+    root, _ = sequence
+    assert count_messages(root / "bag", "/points") == FRAMES
+    stamps, poses = read_odometry(root / "bag")
+    assert len(stamps) == FRAMES and poses.shape == (FRAMES, 4, 4)
+
+
+def test_odometry_on_bag_writes_all_outputs(sequence, capsys):
+    root, _ = sequence
+    out = root / "odom_bag"
+    assert main(["odometry", str(root / "bag"), "--out", str(out), "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert KEYS <= set(metrics)
+    assert metrics["frames"] == FRAMES and metrics["backend"] == "fpfh"
+    assert metrics["status_counts"] == {"init": 1, "ok": FRAMES - 1}
+    assert metrics["rpe_t_m"] < 0.05 and metrics["ate_m"] < 0.3
+    assert (out / "trajectory.png").stat().st_size > 1000
+    stamps, poses = read_tum_poses(out / "poses_tum.txt")
+    assert len(stamps) == FRAMES and np.all(np.diff(stamps) > 0)
+    assert read_kitti_poses(out / "poses_kitti.txt").shape == (FRAMES, 4, 4)
+    assert "translational drift" in capsys.readouterr().out
+
+
+def test_odometry_on_kitti_folder_with_step(sequence):
+    root, seq = sequence
+    out = root / "odom_kitti"
+    assert main(["odometry", str(seq), "--out", str(out), "--step", "2", "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == FRAMES // 2 and metrics["step"] == 2
+    assert metrics["pose_convention"].startswith("cam0")
+    assert metrics["rpe_t_m"] < 0.1
+
+
+def test_bad_input_is_a_clear_error(tmp_path, capsys):
+    assert main(["odometry", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
+    assert "no such input" in capsys.readouterr().err
