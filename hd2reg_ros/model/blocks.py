@@ -1,0 +1,174 @@
+"""KPConv network blocks of Predator/HD2Reg (``models/blocks.py``) on a stacked :class:`Pyramid`.
+
+Every block has ``forward(x, pyramid, layer)`` with x the (N_layer, C) features of the stacked points of
+``layer``; strided blocks return features on ``layer + 1``. Unary blocks ignore the pyramid.
+
+Submodule names (``mlp``, ``batch_norm``, ``KPConv``, ``batch_norm_conv``, ``unary1``, ``unary2``,
+``unary_shortcut``, ``leaky_relu``) are the reference's, so a Predator/HD2Reg state dict maps onto these blocks
+key for key (instance norm holds no state).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from hd2reg_ros.model.kpconv import KPConv
+from hd2reg_ros.model.pyramid import Pyramid
+
+LEAKY_SLOPE = 0.1
+BATCH_NORM_MOMENTUM = 0.02
+
+
+def _pad_zero_row(x: Tensor) -> Tensor:
+    """(N, C) -> (N + 1, C) with a zero shadow row appended."""
+    return torch.cat([x, x.new_zeros((1, x.shape[1]))], dim=0)
+
+
+def max_pool(x: Tensor, inds: Tensor) -> Tensor:
+    """Max over each row's neighbours; shadow indices (== N) read a zero row.
+
+    Args:
+        x: (N, C) features.
+        inds: (Nq, H) int64 indices into x, N = shadow.
+
+    Returns:
+        (Nq, C). Since the shadow row is 0, a query with any shadow neighbour gets max(real..., 0).
+    """
+    gathered = _pad_zero_row(x).index_select(0, inds.reshape(-1)).view(*inds.shape, x.shape[1])
+    return gathered.max(dim=1).values
+
+
+def nearest_upsample(x: Tensor, upsample_inds: Tensor) -> Tensor:
+    """Each fine point takes the feature of its first (closest) coarse neighbour; shadow -> zero row.
+
+    Args:
+        x: (N_coarse, C) features of layer l+1.
+        upsample_inds: (N_fine, H) int64 indices into layer l+1 sorted by distance, shadow = N_coarse.
+
+    Returns:
+        (N_fine, C).
+    """
+    return _pad_zero_row(x).index_select(0, upsample_inds[:, 0])
+
+
+class StackedInstanceNorm(nn.Module):
+    """Predator's "BatchNormBlock": per-channel normalisation over all stacked points of a layer.
+
+    Same as ``InstanceNorm1d(C, affine=False, track_running_stats=False, eps)`` on the [1, C, N] view (biased
+    variance, identical in train and eval), computed directly so that N = 1 yields zeros instead of the
+    reference's error / squeeze bug. No parameters or buffers.
+    """
+
+    def __init__(self, num_channels: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.num_channels = int(num_channels)
+        self.eps = float(eps)
+
+    def extra_repr(self) -> str:
+        return f"{self.num_channels}, eps={self.eps:g}"
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x: (N, C) -> (N, C)."""
+        if x.shape[0] == 0:
+            return x
+        var, mean = torch.var_mean(x, dim=0, correction=0, keepdim=True)
+        return (x - mean) * torch.rsqrt(var + self.eps)
+
+
+def norm(num_channels: int, kind: str = "instance") -> nn.Module:
+    """Normalisation of (N, C) stacked features.
+
+    ``'instance'``: :class:`StackedInstanceNorm` (the reference's actual behaviour); ``'batch'``: true
+    ``BatchNorm1d(C, momentum=0.02)`` (running statistics in eval).
+    """
+    if kind == "instance":
+        return StackedInstanceNorm(num_channels)
+    if kind == "batch":
+        return nn.BatchNorm1d(num_channels, momentum=BATCH_NORM_MOMENTUM)
+    raise ValueError(f"norm kind must be 'instance' or 'batch', got {kind!r}")
+
+
+class UnaryBlock(nn.Module):
+    """Linear(in, out, no bias) -> norm -> LeakyReLU(0.1) (activation optional)."""
+
+    def __init__(self, in_dim: int, out_dim: int, norm_kind: str = "instance", activation: bool = True) -> None:
+        super().__init__()
+        self.in_dim, self.out_dim = int(in_dim), int(out_dim)
+        self.mlp = nn.Linear(self.in_dim, self.out_dim, bias=False)
+        self.batch_norm = norm(self.out_dim, norm_kind)
+        self.leaky_relu = nn.LeakyReLU(LEAKY_SLOPE) if activation else nn.Identity()
+
+    def forward(self, x: Tensor, pyramid: Pyramid | None = None, layer: int = 0) -> Tensor:
+        """x: (N, in) -> (N, out)."""
+        return self.leaky_relu(self.batch_norm(self.mlp(x)))
+
+
+class LastUnaryBlock(nn.Module):
+    """Linear(in, out, no bias); no norm, no activation (the output head)."""
+
+    def __init__(self, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.in_dim, self.out_dim = int(in_dim), int(out_dim)
+        self.mlp = nn.Linear(self.in_dim, self.out_dim, bias=False)
+
+    def forward(self, x: Tensor, pyramid: Pyramid | None = None, layer: int = 0) -> Tensor:
+        """x: (N, in) -> (N, out)."""
+        return self.mlp(x)
+
+
+class SimpleBlock(nn.Module):
+    """KPConv(in -> out/2) on the layer's conv neighbours -> norm -> LeakyReLU(0.1).
+
+    The output dimension is ``out_dim // 2`` as in the reference (block 0 of the encoder: 1 -> 128 gives 64).
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, kernel_points: Tensor | np.ndarray, sigma: float,
+                 norm_kind: str = "instance") -> None:
+        super().__init__()
+        self.in_dim, self.out_dim = int(in_dim), int(out_dim) // 2
+        self.KPConv = KPConv(self.in_dim, self.out_dim, kernel_points, sigma)
+        self.batch_norm = norm(self.out_dim, norm_kind)
+        self.leaky_relu = nn.LeakyReLU(LEAKY_SLOPE)
+
+    def forward(self, x: Tensor, pyramid: Pyramid, layer: int) -> Tensor:
+        """x: (N_layer, in) -> (N_layer, out/2)."""
+        pts = pyramid.points[layer]
+        return self.leaky_relu(self.batch_norm(self.KPConv(pts, pts, pyramid.neighbors[layer], x)))
+
+
+class ResnetBottleneckBlock(nn.Module):
+    """Bottleneck residual KPConv block (``resnetb`` / ``resnetb_strided``).
+
+    Main path: unary in -> out/4 (Identity when in == out/4) -> KPConv(out/4 -> out/4) -> norm -> LReLU ->
+    unary out/4 -> out with norm and no activation. Shortcut: Identity when in == out, else a unary with norm and
+    no activation; when strided, a max-pool over the pool neighbours comes first. Output = LReLU(main + shortcut).
+    Strided: queries are ``points[layer + 1]``, supports ``points[layer]``, neighbours ``pools[layer]``.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, kernel_points: Tensor | np.ndarray, sigma: float,
+                 norm_kind: str = "instance", strided: bool = False) -> None:
+        super().__init__()
+        self.in_dim, self.out_dim, self.strided = int(in_dim), int(out_dim), bool(strided)
+        mid = self.out_dim // 4
+        self.unary1 = nn.Identity() if self.in_dim == mid else UnaryBlock(self.in_dim, mid, norm_kind)
+        self.KPConv = KPConv(mid, mid, kernel_points, sigma)
+        self.batch_norm_conv = norm(mid, norm_kind)
+        self.unary2 = UnaryBlock(mid, self.out_dim, norm_kind, activation=False)
+        self.unary_shortcut = (nn.Identity() if self.in_dim == self.out_dim
+                               else UnaryBlock(self.in_dim, self.out_dim, norm_kind, activation=False))
+        self.leaky_relu = nn.LeakyReLU(LEAKY_SLOPE)
+
+    def forward(self, x: Tensor, pyramid: Pyramid, layer: int) -> Tensor:
+        """x: (N_layer, in) -> (N_layer, out), or (N_{layer+1}, out) when strided."""
+        if self.strided:
+            q_pts, s_pts, inds = pyramid.points[layer + 1], pyramid.points[layer], pyramid.pools[layer]
+        else:
+            q_pts = s_pts = pyramid.points[layer]
+            inds = pyramid.neighbors[layer]
+        main = self.unary1(x)
+        main = self.leaky_relu(self.batch_norm_conv(self.KPConv(q_pts, s_pts, inds, main)))
+        main = self.unary2(main)
+        shortcut = max_pool(x, inds) if self.strided else x
+        return self.leaky_relu(main + self.unary_shortcut(shortcut))

@@ -1,0 +1,123 @@
+"""Rigid KPConv (Predator's variant: linear influence, sum aggregation, D3Feat neighbour-count normalisation)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+# Coordinate of the shadow support appended after the real ones: far from every kernel point, so its influence is 0.
+SHADOW_COORD = 1e6
+
+
+class KPConv(nn.Module):
+    """Kernel point convolution on a stacked batch with a fixed-width neighbour matrix.
+
+    ``out[q] = sum_k sum_h max(0, 1 - |s[n_qh] - q - kp_k| / sigma) * x[n_qh] @ W_k``, divided (when
+    ``normalize_by_neighbors``) by the number of neighbours h whose input feature row sums to > 0, floored at 1.
+
+    State dict: ``weights`` (K, Cin, Cout) is the only trainable tensor; ``kernel_points`` (K, 3) is a
+    persistent *buffer*: saved in checkpoints like the reference's frozen ``nn.Parameter`` but not returned by
+    ``parameters()``, so optimisers never see it and parameter counts exclude it (the reference log counts 45
+    per KPConv extra). The key names match Predator's, so its state dicts load unchanged.
+
+    Memory: queries are processed in chunks; per chunk the big intermediates are the influence tensor
+    (c, K, H) and the gathered features (c, H, Cin). With autograd only the influences and the (Nq, K*Cin)
+    aggregated features are kept for backward.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, kernel_points: Tensor | np.ndarray, sigma: float,
+                 normalize_by_neighbors: bool = True, chunk_elements: int = 1 << 21) -> None:
+        """
+        Args:
+            in_dim: Cin.
+            out_dim: Cout.
+            kernel_points: (K, 3) kernel points in metres (already scaled by the conv radius).
+            sigma: influence extent in metres (``KP_extent * dl_l``).
+            normalize_by_neighbors: apply the D3Feat/Predator neighbour-count normalisation.
+            chunk_elements: target size of the per-chunk (c, H, max(K, Cin)) intermediates, in elements.
+        """
+        super().__init__()
+        kp = torch.as_tensor(kernel_points, dtype=torch.float32).detach()
+        if kp.ndim != 2 or kp.shape[1] != 3:
+            raise ValueError(f"kernel_points must be (K, 3), got {tuple(kp.shape)}")
+        if not (math.isfinite(sigma) and sigma > 0):
+            raise ValueError(f"sigma must be positive, got {sigma}")
+        self.in_dim = int(in_dim)
+        self.out_dim = int(out_dim)
+        self.num_kernel_points = int(kp.shape[0])
+        self.sigma = float(sigma)
+        self.normalize_by_neighbors = bool(normalize_by_neighbors)
+        self.chunk_elements = int(chunk_elements)
+        self.register_buffer("kernel_points", kp.clone())
+        self.weights = nn.Parameter(torch.empty(self.num_kernel_points, self.in_dim, self.out_dim))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """kaiming_uniform_(a=sqrt(5)) on the (K, Cin, Cout) tensor, as the reference (fan_in = Cin * Cout)."""
+        nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
+
+    def extra_repr(self) -> str:
+        return (f"in_dim={self.in_dim}, out_dim={self.out_dim}, K={self.num_kernel_points}, "
+                f"sigma={self.sigma:g}, normalize_by_neighbors={self.normalize_by_neighbors}")
+
+    def influences(self, q_pts: Tensor, s_pts_padded: Tensor, neighb_inds: Tensor) -> Tensor:
+        """Linear kernel influences of the neighbours of a chunk of queries.
+
+        Args:
+            q_pts: (c, 3) query points.
+            s_pts_padded: (Ns + 1, 3) supports with the shadow point appended.
+            neighb_inds: (c, H) int64 indices into ``s_pts_padded``.
+
+        Returns:
+            (c, K, H) weights ``max(0, 1 - d / sigma)``; no gradient (geometry and kernel points are fixed).
+        """
+        rel = (s_pts_padded[neighb_inds] - q_pts[:, None, :]).permute(2, 0, 1)   # (3, c, H)
+        kp = self.kernel_points.to(rel.dtype)
+        # Per-coordinate squared differences summed in place: exact (no |a|^2+|b|^2-2ab cancellation) and
+        # ~5x faster than norming a (c, H, K, 3) difference tensor.
+        d2 = (rel[0, :, None, :] - kp[:, 0, None]).square_()
+        d2 += (rel[1, :, None, :] - kp[:, 1, None]).square_()
+        d2 += (rel[2, :, None, :] - kp[:, 2, None]).square_()
+        return d2.sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_min_(0.0)
+
+    def forward(self, q_pts: Tensor, s_pts: Tensor, neighb_inds: Tensor, x: Tensor) -> Tensor:
+        """
+        Args:
+            q_pts: (Nq, 3) float query points.
+            s_pts: (Ns, 3) float support points (same frame).
+            neighb_inds: (Nq, H) int64 indices into the supports; ``Ns`` is the shadow (no neighbour).
+            x: (Ns, Cin) support features.
+
+        Returns:
+            (Nq, Cout) output features, on ``x``'s device and dtype.
+        """
+        if x.ndim != 2 or x.shape[1] != self.in_dim or len(x) != len(s_pts):
+            raise ValueError(f"x must be ({len(s_pts)}, {self.in_dim}), got {tuple(x.shape)}")
+        n_q, n_h = neighb_inds.shape
+        neighb_inds = neighb_inds.to(device=x.device, dtype=torch.long)
+        s_pad = torch.cat([s_pts.to(x.dtype), s_pts.new_full((1, 3), SHADOW_COORD, dtype=x.dtype)], dim=0)
+        x_pad = torch.cat([x, x.new_zeros((1, self.in_dim))], dim=0)
+        q_pts = q_pts.to(x.dtype)
+        weights = self.weights.to(x.dtype).reshape(self.num_kernel_points * self.in_dim, self.out_dim)
+        if self.normalize_by_neighbors:
+            # A neighbour counts when its feature row sums to > 0 (the shadow row is 0): identical to summing the
+            # gathered (Nq, H, Cin) rows as the reference does, without materialising them.
+            positive = x_pad.detach().sum(dim=1) > 0
+            counts = positive[neighb_inds].sum(dim=1).clamp_min_(1).to(x.dtype)
+
+        chunk = max(1, self.chunk_elements // max(1, n_h * max(self.in_dim, self.num_kernel_points)))
+        outputs = []
+        for start in range(0, n_q, chunk):
+            inds = neighb_inds[start:start + chunk]
+            with torch.no_grad():
+                w = self.influences(q_pts[start:start + chunk], s_pad, inds)          # (c, K, H)
+            feats = x_pad.index_select(0, inds.reshape(-1)).view(len(inds), n_h, self.in_dim)
+            aggregated = torch.bmm(w, feats).view(len(inds), -1)                      # (c, K * Cin)
+            outputs.append(aggregated @ weights)                                      # (c, Cout)
+        out = torch.cat(outputs, dim=0) if outputs else x.new_zeros((0, self.out_dim))
+        if self.normalize_by_neighbors:
+            out = out / counts[:, None]
+        return out

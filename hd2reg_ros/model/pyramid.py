@@ -1,0 +1,229 @@
+"""The KPConv input pyramid of one src/tgt pair (Predator's ``collate_fn_descriptor``) and neighbour calibration.
+
+Layer 0 holds the given (already voxelised) points; layer l+1 is the barycentric grid subsample of layer l at
+dl_{l+1} = first_voxel * 2^(l+1), done per cloud. Both clouds are stacked [src; tgt] at every layer and every radius
+search stays inside its own cloud. Index matrices follow the KPConv format: sorted by distance, truncated to the
+layer's limit, misses hold one shadow index = number of stacked supports.
+
+List lengths: like the reference collate, every list has ``num_layers`` entries. The last layer has no pooling
+and no upsampling, so ``pools[-1]`` and ``upsamples[-1]`` are empty ``(0, 1)`` int64 tensors (the reference's
+placeholders); this keeps ``pools[l]`` / ``upsamples[l]`` indexed by the finer layer l.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+from hd2reg_ros.geometry.neighbors import radius_neighbors, stacked_radius_neighbors
+from hd2reg_ros.geometry.subsample import grid_subsample
+
+# ceil(4/3 * pi * (deform_radius + 1)^3) with deform_radius = 5.0 (3DMatch and KITTI configs): the reference's
+# histogram size and temporary neighbour cap during calibration.
+DEFAULT_HIST_SIZE = int(math.ceil(4.0 / 3.0 * math.pi * (5.0 + 1.0) ** 3))  # 905
+
+
+@dataclass
+class Pyramid:
+    """Multi-scale points and neighbour indices of one stacked pair.
+
+    Attributes:
+        points: per layer l, (N_l, 3) float32 stacked points [src; tgt].
+        neighbors: per layer, (N_l, k_l) int64 conv neighbours into ``points[l]``; shadow = N_l.
+        pools: per layer, (N_{l+1}, k_l) int64 indices of ``points[l]`` around each ``points[l+1]`` (radius r_l);
+            shadow = N_l. ``pools[-1]`` is an empty (0, 1) tensor.
+        upsamples: per layer, (N_l, k_l) int64 indices of ``points[l+1]`` around each ``points[l]``
+            (radius 2 r_l); shadow = N_{l+1}. ``upsamples[-1]`` is an empty (0, 1) tensor.
+        lengths: per layer, (n_src, n_tgt) point counts; n_src + n_tgt = N_l.
+    """
+
+    points: list[Tensor]
+    neighbors: list[Tensor]
+    pools: list[Tensor]
+    upsamples: list[Tensor]
+    lengths: list[tuple[int, int]]
+
+    @property
+    def num_layers(self) -> int:
+        return len(self.points)
+
+    def num_points(self, layer: int) -> int:
+        """N_l, the number of stacked (src + tgt) points of a layer."""
+        return int(self.points[layer].shape[0])
+
+    def to(self, device: torch.device | str) -> Pyramid:
+        """A copy with every tensor on ``device`` (the original is left untouched)."""
+        return Pyramid(points=[p.to(device) for p in self.points],
+                       neighbors=[n.to(device) for n in self.neighbors],
+                       pools=[p.to(device) for p in self.pools],
+                       upsamples=[u.to(device) for u in self.upsamples],
+                       lengths=list(self.lengths))
+
+
+def _as_cloud(name: str, points: np.ndarray | Tensor) -> np.ndarray:
+    if isinstance(points, Tensor):
+        points = points.detach().cpu().numpy()
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3), got {points.shape}")
+    return points
+
+
+def layer_voxel(layer: int, first_voxel: float) -> float:
+    """dl_l = first_voxel * 2^l."""
+    return first_voxel * 2.0 ** layer
+
+
+def layer_radius(layer: int, first_voxel: float, conv_radius: float) -> float:
+    """r_l = conv_radius * dl_l (conv and pool radius of layer l; upsampling uses 2 r_l)."""
+    return conv_radius * layer_voxel(layer, first_voxel)
+
+
+def pyramid_points(src: np.ndarray | Tensor, tgt: np.ndarray | Tensor, num_layers: int,
+                   first_voxel: float) -> tuple[list[np.ndarray], list[tuple[int, int]]]:
+    """Per-layer stacked points without neighbour searches.
+
+    Args:
+        src: (N, 3) source points (layer 0, already voxelised).
+        tgt: (M, 3) target points.
+        num_layers: L >= 1.
+        first_voxel: dl_0 in metres.
+
+    Returns:
+        ``(points, lengths)``: per layer (N_l, 3) float64 stacked [src; tgt] and (n_src, n_tgt).
+    """
+    if num_layers < 1:
+        raise ValueError(f"num_layers must be >= 1, got {num_layers}")
+    clouds = [_as_cloud("src", src), _as_cloud("tgt", tgt)]
+    points, lengths = [], []
+    for layer in range(num_layers):
+        if layer > 0:
+            dl = layer_voxel(layer, first_voxel)
+            clouds = [grid_subsample(c, dl) for c in clouds]
+        points.append(np.concatenate(clouds, axis=0))
+        lengths.append((len(clouds[0]), len(clouds[1])))
+    return points, lengths
+
+
+def _empty_index() -> Tensor:
+    return torch.zeros((0, 1), dtype=torch.int64)
+
+
+def build_pyramid(src: np.ndarray | Tensor, tgt: np.ndarray | Tensor, num_layers: int, first_voxel: float,
+                  conv_radius: float, neighbor_limits: Sequence[int], workers: int = -1) -> Pyramid:
+    """Points, conv neighbours, pools and upsamples of every layer for one pair.
+
+    Args:
+        src: (N, 3) source points, already voxelised at ``first_voxel`` (layer 0 is not subsampled again).
+        tgt: (M, 3) target points, same.
+        num_layers: L (4 in both reference configs).
+        first_voxel: dl_0 in metres (3DMatch 0.025, KITTI 0.30).
+        conv_radius: r_l / dl_l (3DMatch 2.5, KITTI 4.25).
+        neighbor_limits: at least L column counts; limit[l] caps conv, pool and upsample neighbours of layer l.
+        workers: threads for the KD-tree queries (-1: all cores).
+
+    Returns:
+        The :class:`Pyramid` (CPU tensors; use ``.to(device)``).
+    """
+    if len(neighbor_limits) < num_layers:
+        raise ValueError(f"need {num_layers} neighbour limits, got {len(neighbor_limits)}")
+    layer_points, lengths = pyramid_points(src, tgt, num_layers, first_voxel)
+    neighbors, pools, upsamples = [], [], []
+    for layer in range(num_layers):
+        pts, lens, limit = layer_points[layer], lengths[layer], int(neighbor_limits[layer])
+        radius = layer_radius(layer, first_voxel, conv_radius)
+        neighbors.append(torch.from_numpy(stacked_radius_neighbors(pts, pts, lens, lens, radius, limit, workers)))
+        if layer + 1 < num_layers:
+            nxt, nxt_lens = layer_points[layer + 1], lengths[layer + 1]
+            pools.append(torch.from_numpy(
+                stacked_radius_neighbors(nxt, pts, nxt_lens, lens, radius, limit, workers)))
+            upsamples.append(torch.from_numpy(
+                stacked_radius_neighbors(pts, nxt, lens, nxt_lens, 2.0 * radius, limit, workers)))
+        else:
+            pools.append(_empty_index())
+            upsamples.append(_empty_index())
+    return Pyramid(points=[torch.from_numpy(p.astype(np.float32)) for p in layer_points],
+                   neighbors=neighbors, pools=pools, upsamples=upsamples, lengths=lengths)
+
+
+def neighbor_counts(points: np.ndarray, lengths: Sequence[int], radius: float, limit: int | None = None,
+                    workers: int = -1) -> np.ndarray:
+    """Number of valid conv neighbours of each stacked point (itself included) under a cap of ``limit``.
+
+    Equals ``(stacked_radius_neighbors(points, points, lengths, lengths, radius, limit) < N).sum(1)`` exactly
+    (same strict KD-tree query), without an (N, limit) matrix for a large cap: an inclusive ball count bounds the
+    width needed, then the strict search runs in row chunks at that width.
+
+    Args:
+        points: (N, 3) stacked clouds.
+        lengths: per-cloud point counts summing to N.
+        radius: search radius (a support at distance >= radius does not count).
+        limit: cap on the count; None = uncapped.
+        workers: KD-tree threads.
+
+    Returns:
+        (N,) int64 counts.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    out, start = [], 0
+    for n in lengths:
+        cloud = points[start:start + n]
+        start += n
+        if n == 0:
+            continue
+        # The ball query is inclusive (<= radius), so it only bounds the strict count from above.
+        width = int(np.max(cKDTree(cloud).query_ball_point(cloud, radius, return_length=True, workers=workers)))
+        width = width if limit is None else min(width, int(limit))
+        rows = max(1, (1 << 22) // width)
+        for q0 in range(0, n, rows):
+            idx = radius_neighbors(cloud[q0:q0 + rows], cloud, radius, width, workers)
+            out.append(np.sum(idx < n, axis=1))
+    return np.concatenate(out).astype(np.int64) if out else np.zeros(0, dtype=np.int64)
+
+
+def calibrate_neighbor_limits(pairs: Iterable[tuple[np.ndarray | Tensor, np.ndarray | Tensor]], num_layers: int,
+                              first_voxel: float, conv_radius: float, keep_ratio: float = 0.8,
+                              samples_threshold: int = 2000, hist_size: int | None = None,
+                              workers: int = -1) -> list[int]:
+    """Per-layer conv-neighbour limits covering ``keep_ratio`` of the neighbourhoods (Predator's calibrate_neighbors).
+
+    Pairs are consumed in order until every layer's histogram holds more than ``samples_threshold``
+    neighbourhoods (or the iterable ends). Counts are capped at ``hist_size`` and a capped count falls outside the
+    histogram, as in the reference (``bincount(...)[:hist_size]`` after a collate with limit hist_size). The limit of
+    a layer is the smallest count c with ``#(counts <= c) >= keep_ratio * total``.
+
+    Args:
+        pairs: iterable of (src (N, 3), tgt (M, 3)) layer-0 point pairs (training pairs, already voxelised).
+        num_layers, first_voxel, conv_radius: as in :func:`build_pyramid`.
+        keep_ratio: covered fraction of neighbourhoods (0.8).
+        samples_threshold: stop once every layer has more than this many neighbourhoods (2000).
+        hist_size: histogram length; None = 905 = ceil(4/3 pi (5 + 1)^3), the reference's value.
+        workers: KD-tree threads.
+
+    Returns:
+        ``num_layers`` ints. Deterministic for a given pair sequence.
+    """
+    hist_size = DEFAULT_HIST_SIZE if hist_size is None else int(hist_size)
+    if not 0.0 < keep_ratio <= 1.0:
+        raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
+    hists = np.zeros((num_layers, hist_size), dtype=np.int64)
+    for src, tgt in pairs:
+        layer_points, lengths = pyramid_points(src, tgt, num_layers, first_voxel)
+        for layer in range(num_layers):
+            counts = neighbor_counts(layer_points[layer], lengths[layer],
+                                     layer_radius(layer, first_voxel, conv_radius), hist_size, workers)
+            hists[layer] += np.bincount(counts[counts < hist_size], minlength=hist_size)
+        if hists.sum(axis=1).min() > samples_threshold:
+            break
+    totals = hists.sum(axis=1)
+    if np.any(totals == 0):
+        raise ValueError(f"no neighbourhoods to calibrate layers {np.flatnonzero(totals == 0).tolist()}")
+    cumsum = np.cumsum(hists, axis=1)
+    limits = np.sum(cumsum < keep_ratio * totals[:, None], axis=1)
+    return [int(v) for v in limits]
