@@ -21,6 +21,7 @@ from typing import Iterable
 
 import numpy as np
 
+from .cloud_io import read_points
 from ..eval.pose_files import read_kitti_poses, write_kitti_poses
 
 # KITTI odometry sequence 00 Tr (T_cam0_velo, from its calib.txt), rotation projected onto SO(3) so the
@@ -111,47 +112,13 @@ def _seconds_str(stamp_ns: int) -> str:
     return f"{sign}{s}.{ns:09d}"
 
 
-def _detect_columns(raw: np.ndarray) -> int:
-    """3 or 4 floats per point for a float32 buffer whose size allows both.
-
-    A 4th column that is negative or non-finite cannot be intensity (read with the wrong stride it would hold
-    x, y and z values). Otherwise 4 columns, the KITTI standard, unless 3 makes consecutive points lie much
-    closer together: scans are stored in scan order, and the wrong stride permutes coordinates between rows,
-    so successive "points" jump by metres (the case of xyz-only data with all coordinates positive).
-    """
-    sample = raw[: 48 * 4096]  # multiple of 12: whole points under both strides
-    four = sample.reshape(-1, 4)
-    if not np.all(np.isfinite(four[:, 3])) or np.any(four[:, 3] < 0):
-        return 3
-    three = sample.reshape(-1, 3)
-
-    def step(points: np.ndarray) -> float:
-        return float(np.median(np.linalg.norm(np.diff(points[:, :3].astype(np.float64), axis=0), axis=1)))
-
-    return 3 if step(three) < 0.5 * step(four) else 4
-
-
 def read_bin(path: str | Path, columns: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read a KITTI ``.bin`` scan.
+    """Read a KITTI ``.bin`` scan: xyz (N, 3) float64 LiDAR frame, intensity (N,) float32 or None.
 
-    Args:
-        path: float32 file, 4 (x, y, z, intensity) or 3 (x, y, z) numbers per point.
-        columns: 3 or 4 to force the layout; None decides by file size, and by plausibility when the size
-            fits both (a multiple of 48 bytes).
-    Returns:
-        xyz (N, 3) float64 in the LiDAR frame, intensity (N,) float32 or None for 3-column files.
+    One reader for every ``.bin`` in the project: this is :func:`hd2reg_ros.data.cloud_io.read_points` (which
+    detects 3 vs 4 float32 columns when ``columns`` is None).
     """
-    raw = np.fromfile(path, dtype=np.float32)
-    if columns is None:
-        fits3, fits4 = raw.size % 3 == 0, raw.size % 4 == 0
-        if not (fits3 or fits4):
-            raise ValueError(f"{path}: {raw.nbytes} bytes is neither 12 nor 16 bytes per point")
-        columns = _detect_columns(raw) if (fits3 and fits4 and raw.size) else (4 if fits4 else 3)
-    if columns not in (3, 4) or raw.size % columns:
-        raise ValueError(f"{path}: {raw.nbytes} bytes do not hold {columns}-column float32 points")
-    points = raw.reshape(-1, columns)
-    xyz = points[:, :3].astype(np.float64)
-    return xyz, (points[:, 3].copy() if columns == 4 else None)
+    return read_points(path, bin_columns=columns)
 
 
 class KittiSequence:
