@@ -1,4 +1,4 @@
-"""``hd2reg`` command line: synth, bag, odometry.
+"""``hd2reg`` command line: synth, bag, odometry, train, model-info, features, config.
 
 Heavy libraries (open3d, torch, rosbags) are imported inside the subcommands so ``hd2reg --help`` stays instant.
 """
@@ -94,6 +94,58 @@ def cmd_odometry(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from .config import load_train_config
+    from .train.trainer import Trainer
+
+    config = load_train_config(args.config)
+    trainer = Trainer(config, args.out, device=args.device, progress=not args.quiet)
+    metrics = trainer.run(max_steps=args.max_steps, resume=args.resume)
+    print(json.dumps(metrics, indent=2, default=str))
+    return 0
+
+
+def cmd_model_info(args: argparse.Namespace) -> int:
+    from .config import ModelConfig, load_train_config
+    from .model.hd2reg import HD2RegNet, parameter_count
+
+    if args.config in ("lidar", "indoor"):
+        model_config = getattr(ModelConfig, args.config)()
+    else:
+        model_config = load_train_config(args.config).model
+    model = HD2RegNet(model_config)
+    groups: dict[str, int] = {}
+    for name, p in model.named_parameters():
+        groups[name.split(".")[0]] = groups.get(name.split(".")[0], 0) + p.numel()
+    info = {"config": model_config.model_dump(), "parameters": parameter_count(model), "by_module": groups}
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def cmd_features(args: argparse.Namespace) -> int:
+    import torch
+
+    from .data.cloud_io import read_points
+    from .geometry.subsample import grid_subsample
+    from .model.checkpoint import load_checkpoint, model_from_checkpoint
+    from .model.pyramid import build_pyramid
+
+    model, mc = model_from_checkpoint(load_checkpoint(args.checkpoint))
+    src = grid_subsample(read_points(args.src)[0], mc.first_voxel)
+    tgt = grid_subsample(read_points(args.tgt)[0], mc.first_voxel)
+    pyramid = build_pyramid(src, tgt, mc.num_layers, mc.first_voxel, mc.conv_radius, mc.neighbor_limits)
+    with torch.no_grad():
+        out = model(pyramid)
+    ns = len(src)
+    arrays = {"src_points": src.astype(np.float32), "tgt_points": tgt.astype(np.float32)}
+    for key, value in out.items():
+        v = value.numpy()
+        arrays[f"src_{key}"], arrays[f"tgt_{key}"] = v[:ns], v[ns:]
+    np.savez_compressed(args.out, **arrays)
+    print(f"wrote {args.out}: " + ", ".join(f"{k} {v.shape}" for k, v in arrays.items()))
+    return 0
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     from .config import Config, flatten
 
@@ -135,6 +187,26 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--max-frames", type=int, default=0, help="stop after this many registered frames")
     o.add_argument("--quiet", action="store_true")
     o.set_defaults(func=cmd_odometry)
+
+    t = sub.add_parser("train", help="train the HD2Reg network (resumable, CPU or CUDA)")
+    t.add_argument("--config", default=None, help="training YAML, e.g. config/train_lidar.yaml")
+    t.add_argument("--out", required=True, help="run folder: last.pt, best.pt, train_log.jsonl")
+    t.add_argument("--max-steps", type=int, default=None, help="stop at this step (default: the config's)")
+    t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    t.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    m = sub.add_parser("model-info", help="parameter count of a model configuration")
+    m.add_argument("config", help="'lidar', 'indoor' or a training YAML")
+    m.set_defaults(func=cmd_model_info)
+
+    f = sub.add_parser("features", help="dump F^L, F^H, S^L, S^H, O of a pair to an .npz")
+    f.add_argument("src")
+    f.add_argument("tgt")
+    f.add_argument("--checkpoint", required=True)
+    f.add_argument("--out", default="features.npz")
+    f.set_defaults(func=cmd_features)
 
     c = sub.add_parser("config", help="print every configuration key with its default")
     c.set_defaults(func=cmd_config)

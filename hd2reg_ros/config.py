@@ -197,3 +197,85 @@ def load_config(path: str | Path | None = None) -> Config:
             data = node_section["ros__parameters"] or {}
             break
     return Config.model_validate(data)
+
+
+# --- training --------------------------------------------------------------------------------------------------
+
+
+class LossSection(_Section):
+    """Loss radii and weights. Radii left at null take the preset's value scaled to ``model.first_voxel``
+    (``hd2reg_ros.model.losses.LossConfig.for_lidar`` / ``for_indoor`` document the values)."""
+
+    pos_radius: float | None = Field(None, gt=0.0, description="r^p: positives and correspondence filter [m]")
+    local_neg_radius: float | None = Field(None, gt=0.0, description="r_L^n: inner radius of the local ring [m]")
+    global_neg_radius: float | None = Field(None, gt=0.0, description="r_G^n: high-level negatives [m]")
+    overlap_radius: float | None = Field(None, gt=0.0, description="overlap-label radius [m]")
+    max_points: int = Field(512, ge=8, description="sampled correspondences per pair")
+    w_low: float = Field(0.5, ge=0.0, description="weight of the low-level circle loss")
+    w_high: float = Field(1.0, ge=0.0, description="weight of the high-level circle loss")
+    w_overlap: float = Field(1.0, ge=0.0, description="weight of the overlap loss")
+    detector_policy: Literal["warmup", "recall"] = Field(
+        "warmup", description="when the ranking loss switches on: after warm-up epochs (paper) or when the "
+                              "validation recall exceeds a threshold (released code)")
+    warmup_epochs: int = Field(2, ge=0, description="epochs before the detector loss (policy warmup)")
+    recall_threshold: float = Field(0.3, ge=0.0, le=1.0, description="validation recall trigger (policy recall)")
+    reference_masking: bool = Field(False, description="circle-loss masked pairs enter the LSE as exp(0) (code)")
+
+
+class DataSection(_Section):
+    """Where training and validation pairs come from."""
+
+    source: Literal["synthetic", "kitti", "3dmatch"] = Field("synthetic", description="pair source")
+    paths: list[str] = Field(default_factory=list, description="KITTI sequence folders or 3DMatch scene folders")
+    val_paths: list[str] = Field(default_factory=list, description="validation folders (kitti / 3dmatch)")
+    train_seeds: list[int] = Field(default_factory=lambda: list(range(100, 140)),
+                                   description="synthetic world seeds used for training")
+    val_seeds: list[int] = Field(default_factory=lambda: [900, 901], description="held-out synthetic world seeds")
+    styles: list[Literal["urban", "suburban", "road"]] = Field(
+        default_factory=lambda: ["urban", "suburban", "road"], description="synthetic scene styles")
+    sensors: list[Literal["hdl64", "vlp32", "vlp16"]] = Field(
+        default_factory=lambda: ["hdl64", "vlp32", "vlp16"], description="synthetic sensor models")
+    distance_ranges: list[list[float]] = Field(
+        default_factory=lambda: [[0.5, 3.0], [8.0, 10.5]],
+        description="pair distance ranges [m]: short odometry steps and the KITTI protocol (~10 m)")
+    pairs_per_world: int = Field(50, ge=1, description="pairs drawn from one synthetic world")
+    max_points: int = Field(20000, ge=100, description="cap on voxelised points per cloud")
+    min_correspondences: int = Field(256, ge=0, description="pairs with fewer GT correspondences are redrawn")
+    augment: bool = Field(True, description="rotation about z, noise, scale and shift of the network input")
+    val_pairs: int = Field(16, ge=1, description="validation pairs")
+    num_workers: int = Field(1, ge=0, description="DataLoader workers building pyramids beside the trainer")
+
+
+class OptimSection(_Section):
+    lr: float = Field(0.02, gt=0.0, description="SGD learning rate")
+    momentum: float = Field(0.98, ge=0.0, lt=1.0, description="SGD momentum")
+    weight_decay: float = Field(1e-6, ge=0.0, description="SGD weight decay")
+    lr_decay: float = Field(0.95, gt=0.0, le=1.0, description="exponential LR decay per epoch")
+    epoch_steps: int = Field(200, ge=1, description="steps per epoch (LR decay, validation, detector policy)")
+    max_steps: int = Field(2000, ge=1, description="total training steps")
+    checkpoint_every: int = Field(50, ge=1, description="steps between atomic checkpoints")
+    seed: int = Field(0, ge=0, description="seed of sampling, augmentation and initialisation")
+    threads: int = Field(0, ge=0, description="torch CPU threads (0 = torch default)")
+
+
+class TrainConfig(_Section):
+    """Root of a training run's configuration (``hd2reg train --config``)."""
+
+    model: ModelConfig = ModelConfig()
+    loss: LossSection = LossSection()
+    data: DataSection = DataSection()
+    optim: OptimSection = OptimSection()
+
+
+def load_train_config(path: str | Path | None = None) -> TrainConfig:
+    """Load a training YAML (``safe_load``); unknown keys are errors. ``None`` gives the defaults."""
+    if path is None:
+        return TrainConfig()
+    with open(path, encoding="utf-8") as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: top level must be a mapping")
+    preset = (data.get("model") or {}).get("name", "lidar")
+    base = ModelConfig.indoor() if preset == "indoor" else ModelConfig.lidar()
+    data["model"] = {**base.model_dump(), **(data.get("model") or {})}
+    return TrainConfig.model_validate(data)

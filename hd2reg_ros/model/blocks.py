@@ -135,7 +135,7 @@ class SimpleBlock(nn.Module):
     def forward(self, x: Tensor, pyramid: Pyramid, layer: int) -> Tensor:
         """x: (N_layer, in) -> (N_layer, out/2)."""
         pts = pyramid.points[layer]
-        return self.leaky_relu(self.batch_norm(self.KPConv(pts, pts, pyramid.neighbors[layer], x)))
+        return self.leaky_relu(self.batch_norm(self.KPConv(pts, pts, pyramid.neighbors[layer], x, pyramid.cache)))
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -168,7 +168,7 @@ class ResnetBottleneckBlock(nn.Module):
             q_pts = s_pts = pyramid.points[layer]
             inds = pyramid.neighbors[layer]
         main = self.unary1(x)
-        main = self.leaky_relu(self.batch_norm_conv(self.KPConv(q_pts, s_pts, inds, main)))
+        main = self.leaky_relu(self.batch_norm_conv(self.KPConv(q_pts, s_pts, inds, main, pyramid.cache)))
         main = self.unary2(main)
         shortcut = max_pool(x, inds) if self.strided else x
         return self.leaky_relu(main + self.unary_shortcut(shortcut))

@@ -45,9 +45,11 @@ class HD2RegNet(nn.Module):
         self.config = config
         f, d = config.first_feats_dim, config.final_feats_dim
         blocks = []
-        for i, (kind, layer, cin, cout) in enumerate(encoder_plan(f)):
+        for kind, layer, cin, cout in encoder_plan(f):
+            # One kernel disposition per layer (the reference draws one per block): blocks of a layer then share
+            # their influence tensors through the pyramid's cache, which halves the cost of the finest layer.
             kp = scaled_kernel_points(layer_radius(layer, config.first_voxel, config.conv_radius),
-                                      seed=config.kernel_seed + i, num_points=config.num_kernel_points)
+                                      seed=config.kernel_seed + layer, num_points=config.num_kernel_points)
             sigma = config.kp_extent * layer_voxel(layer, config.first_voxel)
             if kind == "simple":
                 blocks.append(SimpleBlock(cin, cout, kp, sigma, config.norm))

@@ -63,39 +63,53 @@ class KPConv(nn.Module):
         return (f"in_dim={self.in_dim}, out_dim={self.out_dim}, K={self.num_kernel_points}, "
                 f"sigma={self.sigma:g}, normalize_by_neighbors={self.normalize_by_neighbors}")
 
-    def influences(self, q_pts: Tensor, s_pts_padded: Tensor, neighb_inds: Tensor) -> Tensor:
+    def influences(self, q_pts: Tensor, s_pts_padded: Tensor, neighb_inds: Tensor,
+                   out: Tensor | None = None) -> Tensor:
         """Linear kernel influences of the neighbours of a chunk of queries.
 
         Args:
             q_pts: (c, 3) query points.
             s_pts_padded: (Ns + 1, 3) supports with the shadow point appended.
             neighb_inds: (c, H) int64 indices into ``s_pts_padded``.
+            out: optional contiguous (c, H, K) buffer to write into (the result is its transposed view).
 
         Returns:
-            (c, K, H) weights ``max(0, 1 - d / sigma)``; no gradient (geometry and kernel points are fixed).
+            (c, K, H) weights ``max(0, 1 - d / sigma)`` (a transposed view); no gradient (geometry and kernel
+            points are fixed).
         """
-        rel = (s_pts_padded[neighb_inds] - q_pts[:, None, :]).permute(2, 0, 1)   # (3, c, H)
+        rel = s_pts_padded[neighb_inds] - q_pts[:, None, :]  # (c, H, 3)
         kp = self.kernel_points.to(rel.dtype)
-        # Per-coordinate squared differences summed in place: exact (no |a|^2+|b|^2-2ab cancellation) and
-        # ~5x faster than norming a (c, H, K, 3) difference tensor.
-        d2 = (rel[0, :, None, :] - kp[:, 0, None]).square_()
-        d2 += (rel[1, :, None, :] - kp[:, 1, None]).square_()
-        d2 += (rel[2, :, None, :] - kp[:, 2, None]).square_()
-        return d2.sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_min_(0.0)
+        # One GEMM gives |rel - kp|^2 = |rel|^2 - 2 rel.kp + |kp|^2 through augmented vectors [rel, |rel|^2, 1] and
+        # [-2 kp, 1, |kp|^2]: ~2x faster than per-coordinate differences on the memory-bound (c, H, K) tensor.
+        # Float32 cancellation costs < 1e-6 m^2 at conv radii of metres, far below any kernel extent.
+        ones = rel.new_ones(rel.shape[:2] + (1,))
+        lhs = torch.cat([rel, rel.square().sum(dim=2, keepdim=True), ones], dim=2)  # (c, H, 5)
+        rhs = torch.cat([-2.0 * kp, kp.new_ones((len(kp), 1)), kp.square().sum(dim=1, keepdim=True)], dim=1)
+        d = torch.matmul(lhs, rhs.t(), out=out).clamp_min_(0.0).sqrt_()  # (c, H, K)
+        return torch.relu_(d.mul_(-1.0 / self.sigma).add_(1.0)).transpose(1, 2)
 
-    def forward(self, q_pts: Tensor, s_pts: Tensor, neighb_inds: Tensor, x: Tensor) -> Tensor:
+    def _cache_key(self, q_pts: Tensor, neighb_inds: Tensor) -> tuple:
+        # Blocks that share kernel points, extent and geometry share influences (see HD2RegNet's kernel layout).
+        return (q_pts.data_ptr(), tuple(q_pts.shape), neighb_inds.data_ptr(), tuple(neighb_inds.shape),
+                self.sigma, tuple(self.kernel_points.flatten().tolist()))
+
+    def forward(self, q_pts: Tensor, s_pts: Tensor, neighb_inds: Tensor, x: Tensor,
+                cache: dict | None = None) -> Tensor:
         """
         Args:
             q_pts: (Nq, 3) float query points.
             s_pts: (Ns, 3) float support points (same frame).
             neighb_inds: (Nq, H) int64 indices into the supports; ``Ns`` is the shadow (no neighbour).
             x: (Ns, Cin) support features.
+            cache: optional dict (one per pyramid) where influences are kept for other KPConvs with the same
+                kernel points, extent and neighbourhoods; without it each call computes its own.
 
         Returns:
             (Nq, Cout) output features, on ``x``'s device and dtype.
         """
         if x.ndim != 2 or x.shape[1] != self.in_dim or len(x) != len(s_pts):
             raise ValueError(f"x must be ({len(s_pts)}, {self.in_dim}), got {tuple(x.shape)}")
+        key = self._cache_key(q_pts, neighb_inds) if cache is not None else None  # before any copy below
         n_q, n_h = neighb_inds.shape
         neighb_inds = neighb_inds.to(device=x.device, dtype=torch.long)
         s_pad = torch.cat([s_pts.to(x.dtype), s_pts.new_full((1, 3), SHADOW_COORD, dtype=x.dtype)], dim=0)
@@ -109,11 +123,22 @@ class KPConv(nn.Module):
             counts = positive[neighb_inds].sum(dim=1).clamp_min_(1).to(x.dtype)
 
         chunk = max(1, self.chunk_elements // max(1, n_h * max(self.in_dim, self.num_kernel_points)))
+        if key is not None and key not in cache:
+            # Filled chunk by chunk: the elementwise passes then stay in cache instead of streaming the whole
+            # (Nq, K, H) tensor through memory several times.
+            with torch.no_grad():
+                buffer = x.new_empty((n_q, n_h, self.num_kernel_points))
+                for i in range(0, n_q, chunk):
+                    self.influences(q_pts[i:i + chunk], s_pad, neighb_inds[i:i + chunk], out=buffer[i:i + chunk])
+                cache[key] = buffer.transpose(1, 2)
         outputs = []
         for start in range(0, n_q, chunk):
             inds = neighb_inds[start:start + chunk]
-            with torch.no_grad():
-                w = self.influences(q_pts[start:start + chunk], s_pad, inds)          # (c, K, H)
+            if key is not None:
+                w = cache[key][start:start + chunk]
+            else:
+                with torch.no_grad():
+                    w = self.influences(q_pts[start:start + chunk], s_pad, inds)      # (c, K, H)
             feats = x_pad.index_select(0, inds.reshape(-1)).view(len(inds), n_h, self.in_dim)
             aggregated = torch.bmm(w, feats).view(len(inds), -1)                      # (c, K * Cin)
             outputs.append(aggregated @ weights)                                      # (c, Cout)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -48,6 +48,8 @@ class Pyramid:
     pools: list[Tensor]
     upsamples: list[Tensor]
     lengths: list[tuple[int, int]]
+    # KPConv influences shared by blocks with the same kernel points and neighbourhoods (see KPConv.forward).
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def num_layers(self) -> int:
