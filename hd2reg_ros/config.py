@@ -100,8 +100,30 @@ class ModelConfig(_Section):
                       "gnn_feats_dim": 256, **overrides})
 
 
+class HD2RegConfig(_Section):
+    """HD2Reg global-to-local matching (network -> RANSAC on F^H keypoints -> F^L in local cells -> SVD)."""
+
+    checkpoint: str = Field("", description="model checkpoint; empty = the model shipped in the package")
+    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="where the network runs")
+    keypoints: int = Field(1000, ge=10, description="high-level keypoints sampled per cloud, p ~ O * S^H")
+    respread_saliency: bool = Field(False, description="re-spread S^H per cloud as the released code does")
+    mutual: bool = Field(False, description="mutual nearest F^H matches only")
+    ransac_distance: float = Field(0.6, gt=0.0, description="coarse RANSAC inlier distance [m]")
+    ransac_max_iterations: int = Field(50_000, ge=100, description="coarse RANSAC iteration cap")
+    ransac_confidence: float = Field(0.9999, gt=0.0, lt=1.0, description="coarse RANSAC stop confidence")
+    min_coarse_inliers: int = Field(8, ge=3, description="fewer coarse inliers: report failure")
+    cell_radius: float = Field(1.5, gt=0.0, description="local cell radius around each coarse inlier [m]")
+    fine_gate: float = Field(0.45, gt=0.0, description="fine matches farther apart after the coarse "
+                                                       "transform are dropped [m]")
+    fine_max_pairs: int = Field(2000, ge=3, description="best-scored fine pairs kept for the SVD")
+    min_fine_pairs: int = Field(20, ge=3, description="fewer fine pairs: keep the coarse transform")
+    weighted_svd: bool = Field(True, description="weight the SVD by S^L * O of both points")
+    refine: Literal["none", "gicp"] = Field("none", description="optional small_gicp refinement after the local "
+                                                                "stage")
+
+
 class RegistrationConfig(_Section):
-    backend: Literal["fpfh"] = Field("fpfh", description="registration engine")
+    backend: Literal["fpfh", "hd2reg"] = Field("fpfh", description="registration engine")
     seed: int = Field(0, ge=0, description="seed of every random choice (RANSAC sampling)")
     threads: int = Field(0, ge=0, description="CPU threads for neighbour searches (0 = all)")
 
@@ -140,6 +162,7 @@ class Config(_Section):
     preprocess: PreprocessConfig = PreprocessConfig()
     registration: RegistrationConfig = RegistrationConfig()
     fpfh: FpfhConfig = FpfhConfig()
+    hd2reg: HD2RegConfig = HD2RegConfig()
     odometry: OdometryConfig = OdometryConfig()
     node: NodeConfig = NodeConfig()
 

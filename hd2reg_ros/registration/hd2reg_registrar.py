@@ -1,0 +1,186 @@
+"""The HD2Reg registration engine: voxelise -> network -> global match on F^H -> local match on F^L -> SVD.
+
+``HD2RegRegistrar(config).register(source, target) -> RegistrationResult`` with per-stage counts and timings.
+The stages after the network are exposed as ``register_features`` so they can be tested with oracle descriptors
+(no trained model needed) and reused with any descriptor source.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from ..config import Config
+from ..geometry.se3 import transform_points
+from ..geometry.subsample import grid_subsample
+from .degeneracy import degeneracy_reason, point_to_plane_information
+from .global_match import descriptor_matches, ransac_on_correspondences, sample_by_score
+from .local_match import fine_alignment, local_cell_matches
+from .result import RegistrationResult
+
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "hd2reg_lidar.pt"
+
+
+@dataclass
+class HD2RegFrame:
+    """A cloud prepared for registration: voxelised points (the network's layer 0)."""
+
+    points: np.ndarray  # (N, 3) float64, sensor frame
+    prepare_ms: float
+
+
+def respread(s: np.ndarray) -> np.ndarray:
+    """The released code's saliency re-spread: (s - mean) / std * 0.37 + mean, negatives set to 0.01."""
+    std = s.std()
+    out = (s - s.mean()) / std * 0.37 + s.mean() if std > 0 else s.copy()
+    return np.where(out < 0, 0.01, out)
+
+
+def _normals(points: np.ndarray, radius: float) -> np.ndarray:
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
+    return np.asarray(pcd.normals)
+
+
+class HD2RegRegistrar:
+    """HD2Reg global-to-local registration; ``prepare``/``register_prepared`` serve the odometry."""
+
+    name = "hd2reg"
+
+    def __init__(self, config: Config | None = None, model=None, model_config=None):
+        """Loads ``config.hd2reg.checkpoint`` (or the shipped model) unless a model is given. With only a
+        ``model_config`` (no model) the registrar does matching only: ``register_features``."""
+        self.config = config or Config()
+        self.device = None
+        if model is None and model_config is None:
+            from ..model.checkpoint import load_checkpoint, model_from_checkpoint
+            from ..model.device import resolve_device
+
+            path = Path(self.config.hd2reg.checkpoint) if self.config.hd2reg.checkpoint else SHIPPED_CHECKPOINT
+            self.device = resolve_device(self.config.hd2reg.device)
+            model, model_config = model_from_checkpoint(load_checkpoint(path), self.device)
+        elif model is not None:
+            self.device = next(model.parameters()).device
+            model_config = model_config or model.config
+        self.model, self.model_config = model, model_config
+
+    # -- preparation and network ----------------------------------------------------------------------------------
+    def prepare(self, xyz: np.ndarray) -> HD2RegFrame:
+        t0 = time.perf_counter()
+        points = grid_subsample(np.asarray(xyz, dtype=np.float64), self.model_config.first_voxel)
+        return HD2RegFrame(points, (time.perf_counter() - t0) * 1e3)
+
+    def features(self, src: np.ndarray, tgt: np.ndarray) -> tuple[dict, dict, dict]:
+        """Network outputs split per cloud (numpy) and timings: ({key: (N, ...)}, {key: (M, ...)}, timings)."""
+        import torch
+
+        from ..model.pyramid import build_pyramid
+
+        if self.model is None:
+            raise ValueError("this registrar was built for matching only (no network)")
+        mc = self.model_config
+        t0 = time.perf_counter()
+        pyramid = build_pyramid(src, tgt, mc.num_layers, mc.first_voxel, mc.conv_radius, mc.neighbor_limits)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            out = self.model(pyramid.to(self.device))
+        t2 = time.perf_counter()
+        ns = len(src)
+        arrays = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in out.items()}
+        return ({k: v[:ns] for k, v in arrays.items()}, {k: v[ns:] for k, v in arrays.items()},
+                {"pyramid": (t1 - t0) * 1e3, "network": (t2 - t1) * 1e3})
+
+    def register(self, source_xyz: np.ndarray, target_xyz: np.ndarray,
+                 initial_guess: np.ndarray | None = None) -> RegistrationResult:
+        """source_xyz, target_xyz: (N, 3) sensor frames. Returns T_target_source."""
+        return self.register_prepared(self.prepare(source_xyz), self.prepare(target_xyz), initial_guess)
+
+    def register_prepared(self, source: HD2RegFrame, target: HD2RegFrame,
+                          initial_guess: np.ndarray | None = None) -> RegistrationResult:
+        """The prior is not used for matching (HD2Reg is global); the odometry only validates against it."""
+        timings = {"prepare": source.prepare_ms + target.prepare_ms}
+        minimum = max(self.config.hd2reg.min_coarse_inliers * 4, 50)
+        for name, frame in (("source", source), ("target", target)):
+            if len(frame.points) < minimum:
+                return RegistrationResult.failure(f"too few {name} points after voxelisation "
+                                                  f"({len(frame.points)} < {minimum})", timings_ms=timings)
+        fs, ft, t_net = self.features(source.points, target.points)
+        timings.update(t_net)
+        result = self.register_features(source.points, target.points, fs, ft)
+        result.timings_ms = {**timings, **result.timings_ms}
+        return result
+
+    # -- matching (no network) ------------------------------------------------------------------------------------
+    def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict) -> RegistrationResult:
+        """Global-to-local matching given per-point outputs.
+
+        src (N, 3), tgt (M, 3) float64; fs/ft: dicts with f_low (·, C), f_high (·, C) unit descriptors and
+        s_low, s_high, overlap (·,) in [0, 1].
+        """
+        c = self.config.hd2reg
+        rng = np.random.default_rng(self.config.registration.seed)
+        timings: dict[str, float] = {}
+        counts = {"source_points": len(src), "target_points": len(tgt)}
+
+        t0 = time.perf_counter()
+        sal_s, sal_t = (respread(fs["s_high"]), respread(ft["s_high"])) if c.respread_saliency else \
+            (fs["s_high"], ft["s_high"])
+        ks = sample_by_score(fs["overlap"] * sal_s, c.keypoints, rng)
+        kt = sample_by_score(ft["overlap"] * sal_t, c.keypoints, rng)
+        pairs = descriptor_matches(fs["f_high"][ks], ft["f_high"][kt], mutual=c.mutual)
+        coarse = ransac_on_correspondences(src[ks], tgt[kt], pairs, c.ransac_distance, ransac_n=3,
+                                           max_iterations=c.ransac_max_iterations, confidence=c.ransac_confidence,
+                                           seed=self.config.registration.seed)
+        timings["global"] = (time.perf_counter() - t0) * 1e3
+        counts.update(keypoints_source=len(ks), keypoints_target=len(kt), coarse_matches=len(pairs),
+                      coarse_inliers=len(coarse.inliers))
+        if len(coarse.inliers) < c.min_coarse_inliers:
+            return RegistrationResult.failure(
+                f"coarse stage has too little support ({len(coarse.inliers)} inliers < {c.min_coarse_inliers})",
+                fitness=coarse.fitness, counts=counts, timings_ms=timings)
+
+        t0 = time.perf_counter()
+        anchors = np.column_stack([ks[coarse.inliers[:, 0]], kt[coarse.inliers[:, 1]]])
+        fine_pairs = local_cell_matches(src, tgt, fs["f_low"], ft["f_low"], anchors, coarse.T_target_source,
+                                        c.cell_radius, c.fine_gate)
+        scores = (fs["s_low"][fine_pairs[:, 0]] * ft["s_low"][fine_pairs[:, 1]] *
+                  fs["overlap"][fine_pairs[:, 0]] * ft["overlap"][fine_pairs[:, 1]])
+        local = fine_alignment(src, tgt, fine_pairs, scores, coarse.T_target_source, c.fine_max_pairs,
+                               c.min_fine_pairs, c.weighted_svd)
+        T = local.T_target_source
+        timings["local"] = (time.perf_counter() - t0) * 1e3
+        counts.update(fine_matches=len(fine_pairs), fine_pairs_used=len(local.pairs),
+                      fine_fallback=int(local.used_fallback))
+
+        if c.refine == "gicp":
+            t0 = time.perf_counter()
+            T = self._gicp(src, tgt, T)
+            timings["refine"] = (time.perf_counter() - t0) * 1e3
+
+        # Geometry check on the fitted pairs (or the coarse inliers): a plane or a corridor gives a transform that is
+        # arbitrary along its free directions, whatever the descriptors say.
+        used = local.pairs if len(local.pairs) >= 6 else anchors
+        warped = transform_points(T, src[used[:, 0]])
+        normals = _normals(tgt, radius=3.0 * self.model_config.first_voxel)[used[:, 1]]
+        info = point_to_plane_information(warped, normals)
+        residual = np.linalg.norm(warped - tgt[used[:, 1]], axis=1)
+        kwargs = dict(fitness=coarse.fitness, inlier_rmse=float(np.sqrt(np.mean(residual ** 2))), information=info,
+                      counts=counts, timings_ms=timings)
+        reason = degeneracy_reason(info)
+        if reason:
+            return RegistrationResult.failure(reason, **kwargs)
+        return RegistrationResult(T_target_source=T, success=True,
+                                  reason=local.reason if local.used_fallback else "", **kwargs)
+
+    def _gicp(self, src: np.ndarray, tgt: np.ndarray, T0: np.ndarray) -> np.ndarray:
+        import small_gicp
+
+        voxel = self.model_config.first_voxel
+        result = small_gicp.align(tgt, src, init_T_target_source=T0, registration_type="GICP",
+                                  downsampling_resolution=voxel, max_correspondence_distance=2.0 * voxel,
+                                  num_threads=2)
+        return np.asarray(result.T_target_source) if result.converged else T0

@@ -1,0 +1,116 @@
+"""HD2Reg global-to-local matching with oracle descriptors (no trained model needed)."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from hd2reg_ros.config import Config, ModelConfig
+from hd2reg_ros.geometry.se3 import invert, random_transform, rre_deg, rte_m, transform_points
+from hd2reg_ros.geometry.subsample import grid_subsample
+from hd2reg_ros.registration.global_match import ransac_on_correspondences
+from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
+from scene_helpers import structured_scene
+
+
+def oracle_outputs(src, tgt, T_gt, rng, outlier_fraction, noise=0.05, dim=32, radius=0.2):
+    """Descriptors that encode the ground truth: tgt gets random unit vectors, each src point its GT partner's
+    vector plus noise; a known fraction of src descriptors (and all without a partner) are random."""
+    def unit(x):
+        return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+    d, j = cKDTree(tgt).query(transform_points(T_gt, src))
+    out_s, out_t = {}, {}
+    for key in ("f_low", "f_high"):
+        ft = unit(rng.normal(size=(len(tgt), dim)))
+        fs = unit(ft[j] + noise * rng.normal(size=(len(src), dim)))
+        bad = (rng.random(len(src)) < outlier_fraction) | (d > radius)
+        fs[bad] = unit(rng.normal(size=(int(bad.sum()), dim)))
+        out_s[key], out_t[key] = fs, ft
+    for key in ("s_low", "s_high", "overlap"):
+        out_s[key], out_t[key] = np.ones(len(src)), np.ones(len(tgt))
+    return out_s, out_t
+
+
+def matcher(**hd2reg) -> HD2RegRegistrar:
+    config = Config().with_overrides({f"hd2reg.{k}": v for k, v in hd2reg.items()})
+    return HD2RegRegistrar(config, model_config=ModelConfig.lidar())
+
+
+@pytest.fixture(scope="module")
+def pair():
+    rng = np.random.default_rng(7)
+    tgt = grid_subsample(structured_scene(11), 0.3)
+    T_gt = random_transform(rng, max_angle_deg=30.0, max_translation=5.0)
+    # Source: the same surface seen from the moved frame, with 1 cm noise and 20 % of the points missing.
+    keep = rng.random(len(tgt)) > 0.2
+    src = transform_points(invert(T_gt), tgt[keep]) + rng.normal(scale=0.01, size=(int(keep.sum()), 3))
+    return src, tgt, T_gt
+
+
+def test_recovers_transform_with_oracle_descriptors(pair):
+    src, tgt, T_gt = pair
+    fs, ft = oracle_outputs(src, tgt, T_gt, np.random.default_rng(0), outlier_fraction=0.5)
+    result = matcher().register_features(src, tgt, fs, ft)
+    assert result.success, result.reason
+    assert rre_deg(result.T_target_source, T_gt) < 0.05
+    assert rte_m(result.T_target_source, T_gt) < 0.01
+    assert result.counts["fine_pairs_used"] >= 100 and not result.counts["fine_fallback"]
+    assert {"global", "local"} <= set(result.timings_ms)
+
+
+def test_global_stage_within_ransac_tolerance_at_70_percent_outliers(pair):
+    src, tgt, T_gt = pair
+    rng = np.random.default_rng(1)
+    # 1000 keypoint matches: each source keypoint with its true partner, then 70 % of them re-pointed at random.
+    ks = np.sort(rng.choice(len(src), 1000, replace=False))
+    _, partner = cKDTree(tgt).query(transform_points(T_gt, src[ks]))
+    matched = partner.copy()
+    outliers = rng.random(len(ks)) < 0.7
+    matched[outliers] = rng.integers(0, len(tgt), int(outliers.sum()))
+    pairs = np.column_stack([np.arange(len(ks)), matched])
+    inlier_rate = np.mean(np.linalg.norm(transform_points(T_gt, src[ks]) - tgt[matched], axis=1) < 0.6)
+    assert inlier_rate < 0.32  # the matches really are ~70 % outliers
+    coarse = ransac_on_correspondences(src[ks], tgt, pairs, distance=0.6, seed=0)
+    # Every source keypoint lands within the RANSAC tolerance of where the ground truth puts it.
+    err = np.linalg.norm(transform_points(coarse.T_target_source, src[ks]) - transform_points(T_gt, src[ks]), axis=1)
+    assert np.max(err) < 0.6
+    assert len(coarse.inliers) >= 0.25 * len(ks)
+
+
+def test_deterministic_under_seed(pair):
+    src, tgt, T_gt = pair
+    fs, ft = oracle_outputs(src, tgt, T_gt, np.random.default_rng(2), outlier_fraction=0.5)
+    a = matcher().register_features(src, tgt, fs, ft).T_target_source
+    b = matcher().register_features(src, tgt, fs, ft).T_target_source
+    np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_single_plane_is_a_failure_with_reason():
+    rng = np.random.default_rng(3)
+    tgt = grid_subsample(np.column_stack([rng.uniform(-20, 20, 30000), rng.uniform(-20, 20, 30000),
+                                          np.zeros(30000)]), 0.3)
+    T_gt = random_transform(rng, 10.0, 2.0, yaw_only=True)
+    src = transform_points(invert(T_gt), tgt)
+    fs, ft = oracle_outputs(src, tgt, T_gt, rng, outlier_fraction=0.3)
+    result = matcher().register_features(src, tgt, fs, ft)
+    assert not result.success and "degenerate" in result.reason
+    np.testing.assert_array_equal(result.T_target_source, np.eye(4))
+
+
+def test_no_support_is_a_failure_with_reason(pair):
+    src, tgt, _ = pair
+    rng = np.random.default_rng(4)
+    unit = lambda x: x / np.linalg.norm(x, axis=1, keepdims=True)  # noqa: E731
+    fs = {"f_low": unit(rng.normal(size=(len(src), 32))), "f_high": unit(rng.normal(size=(len(src), 32)))}
+    ft = {"f_low": unit(rng.normal(size=(len(tgt), 32))), "f_high": unit(rng.normal(size=(len(tgt), 32)))}
+    for d, n in ((fs, len(src)), (ft, len(tgt))):
+        d.update(s_low=np.ones(n), s_high=np.ones(n), overlap=np.ones(n))
+    result = matcher(min_coarse_inliers=30).register_features(src, tgt, fs, ft)
+    assert not result.success and "support" in result.reason
+
+
+def test_too_few_points_is_a_failure_with_reason():
+    reg = matcher()
+    pts = np.random.default_rng(5).uniform(-1, 1, size=(30, 3))
+    result = reg.register_prepared(reg.prepare(pts), reg.prepare(pts))
+    assert not result.success and "too few" in result.reason
