@@ -38,7 +38,7 @@ from ..config import Config, describe, flatten
 from ..data.pointcloud2 import PointCloud2Error, decode_msg
 from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
 from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep
-from ..registration.fpfh import FpfhRegistrar
+from ..registration.factory import make_registrar
 
 try:  # tf2_msgs has no wheel here; broadcast TF only where a ROS install provides it.
     from tf2_msgs.msg import TFMessage
@@ -94,7 +94,7 @@ class RegisterNode(Node):
         self._declare_parameters()
         self.config = self._read_config()
         nc = self.config.node
-        self.odometry = Odometry(FpfhRegistrar(self.config), self.config)
+        self.odometry = Odometry(make_registrar(self.config), self.config)
         self.T_base_lidar = transform_from_pose(nc.extrinsic_base_lidar[:3], nc.extrinsic_base_lidar[3:])
         self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0}
         self.reject_reasons: dict[str, int] = {}
