@@ -1,4 +1,4 @@
-"""``hd2reg`` command line: synth, bag, odometry, train, model-info, features, config.
+"""``hd2reg`` command line: synth, bag, odometry, register, pairs, train, model-info, features, config.
 
 Heavy libraries (open3d, torch, rosbags) are imported inside the subcommands so ``hd2reg --help`` stays instant.
 """
@@ -45,19 +45,14 @@ def cmd_bag(args: argparse.Namespace) -> int:
 
 
 def cmd_odometry(args: argparse.Namespace) -> int:
-    from .config import load_config
     from .data.sequence_source import open_sequence
     from .eval.odometry_report import format_metrics_table, write_odometry_outputs
     from .geometry.se3 import invert
     from .odometry import Odometry, run_sequence
 
-    config = load_config(args.config)
-    overrides = {"registration.backend": args.backend}
-    if args.checkpoint:
-        overrides["hd2reg.checkpoint"] = args.checkpoint
+    config = _runtime_config(args)
     if args.step is not None:
-        overrides["odometry.step"] = args.step
-    config = config.with_overrides(overrides)
+        config = config.with_overrides({"odometry.step": args.step})
     step = config.odometry.step
     source = open_sequence(args.input, args.topic)
     for note in source.notes:
@@ -86,6 +81,84 @@ def cmd_odometry(args: argparse.Namespace) -> int:
                                             "status_counts": run.status_counts()})
     print(format_metrics_table(metrics))
     print(f"wrote {Path(args.out).resolve()}/{{poses_kitti.txt, poses_tum.txt, metrics.json, trajectory.png}}")
+    return 0
+
+
+def _runtime_config(args: argparse.Namespace):
+    from .config import load_config
+
+    config = load_config(getattr(args, "config", None))
+    overrides = {"registration.backend": args.backend}
+    if getattr(args, "checkpoint", None):
+        overrides["hd2reg.checkpoint"] = args.checkpoint
+    return config.with_overrides(overrides)
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    from .data.cloud_io import read_points
+    from .registration.factory import make_registrar
+    from .registration.preprocess import clean_cloud
+
+    config = _runtime_config(args)
+    registrar = make_registrar(config)
+    src = clean_cloud(read_points(args.src)[0], config.preprocess).xyz
+    tgt = clean_cloud(read_points(args.tgt)[0], config.preprocess).xyz
+    result = registrar.register(src, tgt)
+    summary = {"backend": config.registration.backend, "source": args.src, "target": args.tgt, **result.summary()}
+    if args.out:
+        np.savetxt(args.out, result.T_target_source, fmt="%.17g")
+    print(json.dumps(summary, indent=2))
+    return 0 if result.success else 1
+
+
+def cmd_pairs(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from .data.sequence_source import open_sequence
+    from .eval.registration_metrics import kitti_registration_summary, pair_errors
+    from .geometry.se3 import invert
+    from .registration.factory import make_registrar
+    from .registration.preprocess import clean_cloud
+    from .train.pairs import kitti_pair_indices
+
+    config = _runtime_config(args)
+    source = open_sequence(args.input, args.topic)
+    if source.gt_poses_lidar is None:
+        raise ValueError(f"{args.input}: the pair protocol needs ground-truth poses")
+    gt = source.gt_poses_lidar
+    positions = (source.Tr @ gt @ invert(source.Tr) if source.Tr is not None else gt)[:, :3, 3]
+    pairs = kitti_pair_indices(positions, min_distance=args.distance)
+    if args.max_pairs:
+        pairs = pairs[: args.max_pairs]
+    if not pairs:
+        raise ValueError(f"{args.input}: no frame pairs {args.distance} m apart")
+    needed = sorted({i for p in pairs for i in p})
+    clouds = {i: clean_cloud(xyz, config.preprocess).xyz for i, (_, xyz) in enumerate(source.frames()) if i in needed}
+    registrar = make_registrar(config)
+    rows = []
+    for i, j in tqdm(pairs, disable=args.quiet, unit="pair", desc="pairs"):
+        T_gt = invert(gt[i]) @ gt[j]  # target i <- source j
+        t0 = time.perf_counter()
+        result = registrar.register(clouds[j], clouds[i])
+        ms = (time.perf_counter() - t0) * 1e3
+        rre, rte = pair_errors(result.T_target_source, T_gt)
+        rows.append((i, j, float(np.linalg.norm(T_gt[:3, 3])), rre, rte, ms, result.success, result.reason))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rre, rte, ms = (np.array([r[k] for r in rows]) for k in (3, 4, 5))
+    metrics = {**kitti_registration_summary(rre, rte), "mean_ms": float(ms.mean()),
+               "backend": config.registration.backend, "input": str(source.path), "distance_m": args.distance,
+               "failures_reported": int(sum(not r[6] for r in rows))}
+    metrics = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in metrics.items()}
+    with open(out / "metrics.json", "w", encoding="utf-8") as f:
+        json.dump(metrics, f, indent=2, sort_keys=True)
+    with open(out / "pairs.csv", "w", encoding="utf-8") as f:
+        f.write("target,source,distance_m,rre_deg,rte_m,ms,success,reason\n")
+        for r in rows:
+            f.write(",".join(str(v) for v in r[:7]) + f",\"{r[7]}\"\n")
+    print(json.dumps(metrics, indent=2, sort_keys=True))
     return 0
 
 
@@ -190,6 +263,27 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--max-frames", type=int, default=0, help="stop after this many registered frames")
     o.add_argument("--quiet", action="store_true")
     o.set_defaults(func=cmd_odometry)
+
+    r = sub.add_parser("register", help="register two clouds (.bin/.pcd/.ply): prints T_target_source + summary")
+    r.add_argument("src")
+    r.add_argument("tgt")
+    r.add_argument("--backend", choices=["fpfh", "hd2reg"], default="hd2reg")
+    r.add_argument("--checkpoint", default=None, help="HD2Reg model (default: the one shipped in the package)")
+    r.add_argument("--config", default=None, help="YAML configuration")
+    r.add_argument("--out", default=None, help="write the 4x4 to this text file")
+    r.set_defaults(func=cmd_register)
+
+    pp = sub.add_parser("pairs", help="KITTI pair protocol (~10 m apart) on a sequence with ground truth")
+    pp.add_argument("input", help="KITTI sequence folder or ROS 2 bag with ground truth")
+    pp.add_argument("--out", required=True, help="writes OUT/metrics.json and OUT/pairs.csv")
+    pp.add_argument("--backend", choices=["fpfh", "hd2reg"], default="hd2reg")
+    pp.add_argument("--checkpoint", default=None)
+    pp.add_argument("--config", default=None)
+    pp.add_argument("--topic", default=None)
+    pp.add_argument("--distance", type=float, default=10.0, help="pair distance of the protocol [m]")
+    pp.add_argument("--max-pairs", type=int, default=0)
+    pp.add_argument("--quiet", action="store_true")
+    pp.set_defaults(func=cmd_pairs)
 
     t = sub.add_parser("train", help="train the HD2Reg network (resumable, CPU or CUDA)")
     t.add_argument("--config", default=None, help="training YAML, e.g. config/train_lidar.yaml")

@@ -59,3 +59,28 @@ def test_odometry_on_kitti_folder_with_step(sequence):
 def test_bad_input_is_a_clear_error(tmp_path, capsys):
     assert main(["odometry", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
     assert "no such input" in capsys.readouterr().err
+
+
+def test_register_two_scans_prints_transform(sequence, tmp_path, capsys):
+    _, seq = sequence
+    out = tmp_path / "T.txt"
+    scans = sorted((seq / "velodyne").glob("*.bin"))
+    assert main(["register", str(scans[1]), str(scans[0]), "--backend", "fpfh", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["success"] and set(summary["timings_ms"]) >= {"global", "local"}
+    from hd2reg_ros.data.kitti import KittiSequence
+    from hd2reg_ros.geometry.se3 import invert, rte_m
+
+    poses = KittiSequence(seq).poses_lidar
+    assert rte_m(np.loadtxt(out), invert(poses[0]) @ poses[1]) < 0.05
+
+
+def test_pairs_protocol_writes_metrics(sequence, tmp_path):
+    root, seq = sequence
+    out = tmp_path / "pairs"
+    assert main(["pairs", str(seq), "--out", str(out), "--backend", "fpfh", "--distance", "2.0", "--max-pairs", "2",
+                 "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"pairs", "rr", "rre_deg_mean", "rte_m_mean", "rre_deg_median", "rte_m_median", "mean_ms"} <= set(metrics)
+    assert metrics["pairs"] == 2 and metrics["rr"] == 1.0
+    assert len((out / "pairs.csv").read_text().splitlines()) == 3
