@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 DEMO   ?= demo_out
 FRAMES ?= 100
 
-.PHONY: setup test demo clean
+.PHONY: setup test demo benchmark clean
 
 $(STAMP): requirements.txt setup.py
 	@# open3d needs libusb-1.0.so.0 at import; install the Debian package when missing and we are root.
@@ -34,3 +34,7 @@ demo: $(STAMP)
 
 clean:
 	rm -rf $(DEMO) build install log .pytest_cache
+
+benchmark: $(STAMP)
+	$(BIN)/python -m pip install -q -r requirements-bench.txt
+	$(BIN)/hd2reg benchmark --out docs/BENCHMARKS.md --work results/benchmark

@@ -112,12 +112,8 @@ def cmd_register(args: argparse.Namespace) -> int:
 
 
 def cmd_pairs(args: argparse.Namespace) -> int:
-    import time
-
-    from tqdm import tqdm
-
     from .data.sequence_source import open_sequence
-    from .eval.registration_metrics import kitti_registration_summary, pair_errors
+    from .eval.pair_protocol import registrar_function, run_pair_protocol
     from .geometry.se3 import invert
     from .registration.factory import make_registrar
     from .registration.preprocess import clean_cloud
@@ -129,36 +125,33 @@ def cmd_pairs(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.input}: the pair protocol needs ground-truth poses")
     gt = source.gt_poses_lidar
     positions = (source.Tr @ gt @ invert(source.Tr) if source.Tr is not None else gt)[:, :3, 3]
-    pairs = kitti_pair_indices(positions, min_distance=args.distance)
-    if args.max_pairs:
-        pairs = pairs[: args.max_pairs]
+    pairs = kitti_pair_indices(positions, min_distance=args.distance)[: args.max_pairs or None]
     if not pairs:
         raise ValueError(f"{args.input}: no frame pairs {args.distance} m apart")
-    needed = sorted({i for p in pairs for i in p})
+    needed = {i for p in pairs for i in p}
     clouds = {i: clean_cloud(xyz, config.preprocess).xyz for i, (_, xyz) in enumerate(source.frames()) if i in needed}
-    registrar = make_registrar(config)
-    rows = []
-    for i, j in tqdm(pairs, disable=args.quiet, unit="pair", desc="pairs"):
-        T_gt = invert(gt[i]) @ gt[j]  # target i <- source j
-        t0 = time.perf_counter()
-        result = registrar.register(clouds[j], clouds[i])
-        ms = (time.perf_counter() - t0) * 1e3
-        rre, rte = pair_errors(result.T_target_source, T_gt)
-        rows.append((i, j, float(np.linalg.norm(T_gt[:3, 3])), rre, rte, ms, result.success, result.reason))
+    rows, metrics = run_pair_protocol(registrar_function(make_registrar(config)), clouds, gt, pairs,
+                                      progress=not args.quiet)
+    metrics.update(backend=config.registration.backend, input=str(source.path), distance_m=args.distance)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rre, rte, ms = (np.array([r[k] for r in rows]) for k in (3, 4, 5))
-    metrics = {**kitti_registration_summary(rre, rte), "mean_ms": float(ms.mean()),
-               "backend": config.registration.backend, "input": str(source.path), "distance_m": args.distance,
-               "failures_reported": int(sum(not r[6] for r in rows))}
-    metrics = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in metrics.items()}
     with open(out / "metrics.json", "w", encoding="utf-8") as f:
         json.dump(metrics, f, indent=2, sort_keys=True)
     with open(out / "pairs.csv", "w", encoding="utf-8") as f:
         f.write("target,source,distance_m,rre_deg,rte_m,ms,success,reason\n")
         for r in rows:
-            f.write(",".join(str(v) for v in r[:7]) + f",\"{r[7]}\"\n")
+            f.write(f"{r.target},{r.source},{r.distance_m},{r.rre_deg},{r.rte_m},{r.ms},{r.success},\"{r.reason}\"\n")
     print(json.dumps(metrics, indent=2, sort_keys=True))
+    return 0
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from .eval.benchmark import run_benchmark
+
+    command = "hd2reg benchmark " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "hd2reg benchmark"
+    path = run_benchmark(args.out, args.work, checkpoint=args.checkpoint, frames=args.frames,
+                         max_pairs=args.max_pairs, progress=not args.quiet, command=command.strip())
+    print(path.read_text())
     return 0
 
 
@@ -284,6 +277,16 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--max-pairs", type=int, default=0)
     pp.add_argument("--quiet", action="store_true")
     pp.set_defaults(func=cmd_pairs)
+
+    bm = sub.add_parser("benchmark", help="ours vs FPFH, KISS-ICP and small_gicp on the same data -> BENCHMARKS.md "
+                                          "(peers: pip install -r requirements-bench.txt)")
+    bm.add_argument("--out", default="docs/BENCHMARKS.md")
+    bm.add_argument("--work", default="results/benchmark", help="generated sequences and per-run outputs")
+    bm.add_argument("--checkpoint", default=None, help="HD2Reg model (default: the one shipped in the package)")
+    bm.add_argument("--frames", type=int, default=100, help="frames per held-out synthetic sequence")
+    bm.add_argument("--max-pairs", type=int, default=0, help="cap on KITTI-protocol pairs per sequence")
+    bm.add_argument("--quiet", action="store_true")
+    bm.set_defaults(func=cmd_benchmark)
 
     t = sub.add_parser("train", help="train the HD2Reg network (resumable, CPU or CUDA)")
     t.add_argument("--config", default=None, help="training YAML, e.g. config/train_lidar.yaml")

@@ -1,0 +1,197 @@
+"""``hd2reg benchmark``: ours against the peers on the same data in one run, written to docs/BENCHMARKS.md.
+
+Data: held-out synthetic sequences (seeds never used for training or validation) as odometry (every frame and
+every 5th frame) and as KITTI-protocol pairs (~10 m apart), plus the real scans in ../shared/data/real when present
+(the Velodyne pair against its small_gicp reference; KITTI 00 frames 0-1 against the KITTI poses, loose).
+Methods: HD2Reg (ours), Open3D FPFH + RANSAC + ICP (the project's ``fpfh`` backend), KISS-ICP and small_gicp.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config
+from ..data.kitti import KittiSequence
+from ..data.synthetic.world import generate_sequence
+from ..geometry.se3 import invert, rre_deg, rte_m
+from ..odometry import Odometry, run_sequence
+from ..registration.factory import make_registrar
+from ..registration.preprocess import clean_cloud
+from ..train.pairs import kitti_pair_indices
+from .odometry_report import write_odometry_outputs
+from .pair_protocol import registrar_function, run_pair_protocol
+from .peers import KissIcpOdometry, SmallGicpOdometry, run_frame_odometry, small_gicp_pair
+
+HELD_OUT = ((990, "urban", False), (991, "suburban", True))  # (seed, style, flat ground); never in training
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import torch
+
+    return (f"{cpu}, {os.cpu_count()} cores visible, torch {torch.__version__} ({torch.get_num_threads()} threads), "
+            f"Python {platform.python_version()}, no GPU used")
+
+
+def _fmt(v, spec: str) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+
+
+class Benchmark:
+    def __init__(self, work: Path, checkpoint: str | None, frames: int, max_pairs: int, progress: bool):
+        self.work, self.frames, self.max_pairs, self.progress = Path(work), frames, max_pairs, progress
+        base = Config()
+        ours = {"registration.backend": "hd2reg"}
+        if checkpoint:
+            ours["hd2reg.checkpoint"] = checkpoint
+        self.configs = {"HD2Reg (ours)": base.with_overrides(ours),
+                        "FPFH+RANSAC+ICP": base.with_overrides({"registration.backend": "fpfh"})}
+        self.registrars = {name: make_registrar(c) for name, c in self.configs.items()}
+        self.odometry_rows: list[dict] = []
+        self.pair_rows: list[dict] = []
+        self.real_rows: list[dict] = []
+
+    def sequences(self) -> list[tuple[str, Path]]:
+        out = []
+        for k, (seed, style, flat) in enumerate(HELD_OUT):
+            seq = self.work / "kitti" / "sequences" / f"{k:02d}"
+            if not (seq / "times.txt").exists() or len(list((seq / "velodyne").glob("*.bin"))) != self.frames:
+                generate_sequence(self.work / "kitti", frames=self.frames, seed=seed, sequence=f"{k:02d}",
+                                  sensor="hdl64", style=style, flat_ground=flat, progress=self.progress)
+            out.append((f"seed {seed} {style}{' flat' if flat else ''}", seq))
+        return out
+
+    def odometry(self, label: str, seq_dir: Path, step: int) -> None:
+        seq = KittiSequence(seq_dir)
+        idx = list(range(0, len(seq), step))
+        gt = seq.poses_lidar[idx]
+        gt = invert(gt[0]) @ gt
+
+        def frames():
+            for i in idx:
+                yield int(seq.times_ns[i]), seq.scan(i)[0]
+
+        methods = {name: None for name in self.configs} | {"KISS-ICP": KissIcpOdometry, "small_gicp": SmallGicpOdometry}
+        for name, peer in methods.items():
+            out = self.work / "odometry" / seq_dir.name / f"{name.split()[0].lower()}_step{step}"
+            if peer is None:
+                config = self.configs[name].with_overrides({"odometry.step": step})
+                run = run_sequence(Odometry(self.registrars[name], config), frames(), total=len(idx),
+                                   progress=self.progress)
+                stamps, poses, ms = run.stamps_ns, run.poses, run.frame_ms
+                status = run.status_counts()
+                if len(run.kept) != len(idx):
+                    gt_used = invert(gt[run.kept[0]]) @ gt[run.kept]
+                else:
+                    gt_used = gt
+            else:
+                stamps, poses, ms = run_frame_odometry(peer(), frames())
+                status, gt_used = {}, gt
+            m = write_odometry_outputs(out, stamps, poses, gt_used, seq.Tr, ms, extra={"backend": name})
+            self.odometry_rows.append({"sequence": label, "step": step, "method": name, **m,
+                                       "status": ", ".join(f"{k} {v}" for k, v in sorted(status.items()))})
+
+    def pairs(self, label: str, seq_dir: Path) -> None:
+        seq = KittiSequence(seq_dir)
+        cam = seq.Tr @ seq.poses_lidar @ invert(seq.Tr)
+        pairs = kitti_pair_indices(cam[:, :3, 3])[: self.max_pairs or None]
+        needed = {i for p in pairs for i in p}
+        clouds = {i: clean_cloud(seq.scan(i)[0], Config().preprocess).xyz for i in sorted(needed)}
+        functions = {name: registrar_function(r) for name, r in self.registrars.items()}
+        functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
+        for name, fn in functions.items():
+            _, m = run_pair_protocol(fn, clouds, seq.poses_lidar, pairs, progress=self.progress)
+            self.pair_rows.append({"sequence": label, "method": name, **m})
+
+    def real(self) -> None:
+        cases = []
+        vp = REAL / "velodyne_pair"
+        if vp.is_dir():
+            from ..data.cloud_io import read_points
+
+            cases.append(("Velodyne pair (small_gicp reference)", read_points(vp / "251371071.pcd")[0],
+                          read_points(vp / "251370668.pcd")[0],
+                          np.loadtxt(vp / "small_gicp_variant" / "T_target_source.txt")))
+        k0 = REAL / "kitti00_frames0-1"
+        if k0.is_dir():
+            seq = KittiSequence(k0)
+            cases.append(("KITTI 00 frames 1->0 (poses, ~0.2 m loose)", seq.scan(1)[0], seq.scan(0)[0],
+                          invert(seq.poses_lidar[0]) @ seq.poses_lidar[1]))
+        functions = {name: registrar_function(r) for name, r in self.registrars.items()}
+        functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
+        for label, src, tgt, T_ref in cases:
+            src, tgt = (clean_cloud(x, Config().preprocess).xyz for x in (src, tgt))
+            for name, fn in functions.items():
+                t0 = time.perf_counter()
+                T, ok, reason = fn(src, tgt)
+                ms = (time.perf_counter() - t0) * 1e3
+                self.real_rows.append({"case": label, "method": name, "rre_deg": rre_deg(T, T_ref),
+                                       "rte_m": rte_m(T, T_ref), "ms": ms, "success": ok, "reason": reason})
+
+    def markdown(self, command: str) -> str:
+        lines = ["# Benchmarks", "", f"Generated by `{command}` on {time.strftime('%Y-%m-%d')}.", "",
+                 f"Machine: {machine()}.", "",
+                 "Synthetic sequences are held out (seeds 990/991 are used neither for training, 100-159, nor for "
+                 "validation, 900-903), 10 Hz HDL-64-like scans. Drift is the KITTI devkit's translational error "
+                 "(segments as listed: 100-800 m, or 10-80 m when a sequence is shorter than 100 m), in the "
+                 "camera-0 convention like KITTI. Times are per frame / per pair on this machine.", "",
+                 "## Odometry", "",
+                 "| sequence | step | method | drift % | rot. drift deg/100 m | ATE m | ms/frame | frame status |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for r in self.odometry_rows:
+            lines.append(f"| {r['sequence']} | {r['step']} | {r['method']} | {_fmt(r.get('drift_t_pct'), '.2f')} | "
+                         f"{_fmt(r.get('drift_r_deg_per_100m'), '.3f')} | {_fmt(r.get('ate_m'), '.3f')} | "
+                         f"{_fmt(r.get('mean_ms'), '.0f')} | {r['status']} |")
+        if self.odometry_rows:
+            lengths = self.odometry_rows[0].get("drift_lengths_m") or []
+            lines += ["", f"Drift segments: {lengths} m."]
+        lines += ["", "## KITTI-protocol pairs (~10 m apart)", "",
+                  "| sequence | method | pairs | RR | RRE mean deg | RTE mean m | RRE median | RTE median | ms/pair | "
+                  "reported failures |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in self.pair_rows:
+            lines.append(f"| {r['sequence']} | {r['method']} | {r['pairs']} | {_fmt(r['rr'], '.3f')} | "
+                         f"{_fmt(r['rre_deg_mean'], '.3f')} | {_fmt(r['rte_m_mean'], '.3f')} | "
+                         f"{_fmt(r['rre_deg_median'], '.3f')} | {_fmt(r['rte_m_median'], '.3f')} | "
+                         f"{_fmt(r['mean_ms'], '.0f')} | {r['failures_reported']} |")
+        lines += ["", "RR: RRE < 5 deg and RTE < 2 m; a reported failure counts as a miss. Means/medians over the "
+                      "successful pairs.", ""]
+        if self.real_rows:
+            lines += ["## Real scans (../shared/data/real)", "", "| case | method | RRE deg | RTE m | ms | success |",
+                      "|---|---|---|---|---|---|"]
+            for r in self.real_rows:
+                lines.append(f"| {r['case']} | {r['method']} | {r['rre_deg']:.3f} | {r['rte_m']:.3f} | "
+                             f"{r['ms']:.0f} | {r['success']}{' (' + r['reason'] + ')' if r['reason'] else ''} |")
+            lines.append("")
+        return "\n".join(lines)
+
+
+def run_benchmark(out_md: str | Path, work: str | Path, checkpoint: str | None = None, frames: int = 100,
+                  max_pairs: int = 0, steps: tuple[int, ...] = (1, 5), progress: bool = True,
+                  command: str = "hd2reg benchmark") -> Path:
+    bench = Benchmark(Path(work), checkpoint, frames, max_pairs, progress)
+    for label, seq in bench.sequences():
+        for step in steps:
+            bench.odometry(label, seq, step)
+        bench.pairs(label, seq)
+    bench.real()
+    out_md = Path(out_md)
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    out_md.write_text(bench.markdown(command) + "\n", encoding="utf-8")
+    with open(Path(work) / "benchmark.json", "w", encoding="utf-8") as f:
+        json.dump({"odometry": bench.odometry_rows, "pairs": bench.pair_rows, "real": bench.real_rows}, f, indent=2,
+                  default=str)
+    return out_md
