@@ -207,6 +207,15 @@ def cmd_features(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from .model.checkpoint import export_model
+
+    notes = {"notes": args.notes} if args.notes else None
+    weights, card = export_model(args.checkpoint, args.out, notes)
+    print(f"wrote {weights} and {card}")
+    return 0
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     from .config import Config, flatten
 
@@ -307,6 +316,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--checkpoint", required=True)
     f.add_argument("--out", default="features.npz")
     f.set_defaults(func=cmd_features)
+
+    e = sub.add_parser("export", help="inference checkpoint + JSON card from a training checkpoint")
+    e.add_argument("checkpoint", help="a training checkpoint, e.g. runs/lidar/best.pt")
+    e.add_argument("--out", default="hd2reg_ros/weights/hd2reg_lidar.pt")
+    e.add_argument("--notes", default="", help="free text stored in the card (where/how long it was trained)")
+    e.set_defaults(func=cmd_export)
 
     c = sub.add_parser("config", help="print every configuration key with its default")
     c.add_argument("--ros-params", action="store_true", help="as a ROS 2 parameter file (config/register_node.yaml)")

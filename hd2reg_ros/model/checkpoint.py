@@ -65,6 +65,7 @@ def save_checkpoint(path: str | Path, model: nn.Module, model_config: ModelConfi
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a checkpoint shipped as package data must be readable
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -99,3 +100,45 @@ def model_from_checkpoint(data: dict, device: str | torch.device = "cpu"):
     except RuntimeError as e:
         raise CheckpointError(f"checkpoint weights do not fit its own model configuration: {e}") from e
     return model.to(device).eval(), config
+
+
+def sha256(path: str | Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def export_model(run_checkpoint: str | Path, out: str | Path, notes: dict | None = None) -> tuple[Path, Path]:
+    """Write an inference checkpoint (weights, model configuration, metrics; no optimiser state) and its card
+    ``<out>.json`` (training configuration, data seeds, steps, validation history, sha256 of the weights)."""
+    import json
+
+    data = load_checkpoint(run_checkpoint)
+    model, config = model_from_checkpoint(data)
+    extra = data.get("extra") or {}
+    out = save_checkpoint(out, model, config, step=data["step"], epoch=data["epoch"], metrics=data["metrics"],
+                          train_config=data.get("train_config"),
+                          extra={"history": extra.get("history", []), "source_git_revision": data["git_revision"]})
+    train = data.get("train_config") or {}
+    card = {
+        "file": out.name,
+        "sha256": sha256(out),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "model_config": config.model_dump(),
+        "steps": int(data["step"]),
+        "epochs": int(data["epoch"]),
+        "trained_by_git_revision": data["git_revision"],
+        "data": train.get("data"),
+        "optim": train.get("optim"),
+        "loss": train.get("loss"),
+        "validation": data["metrics"],
+        "validation_history": extra.get("history", []),
+        **(notes or {}),
+    }
+    card_path = out.with_suffix(".json")
+    card_path.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    return out, card_path
