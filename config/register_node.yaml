@@ -49,6 +49,12 @@ register_node:
     node:
       mode: consecutive
       input_topic: points
+      source_topic: source_points
+      target_topic: target_points
+      slop_sec: 0.05
+      sync_queue_size: 10
+      max_frame_gap_sec: 1.0
+      diagnostics_period_sec: 1.0
       odom_topic: odom
       transform_topic: ~/transform
       odom_frame: odom

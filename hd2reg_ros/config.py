@@ -131,8 +131,16 @@ class RegistrationConfig(_Section):
 class NodeConfig(_Section):
     """ROS 2 adapter: topics, QoS, frames, queueing. Read by ``ros/`` only; the core ignores it."""
 
-    mode: Literal["consecutive"] = Field("consecutive", description="consecutive frames of one LiDAR")
+    mode: Literal["consecutive", "pair"] = Field("consecutive", description="consecutive frames of one LiDAR, or "
+                                                                            "pairs from two topics")
     input_topic: str = Field("points", min_length=1, description="PointCloud2 input (consecutive mode)")
+    source_topic: str = Field("source_points", min_length=1, description="PointCloud2 source (pair mode)")
+    target_topic: str = Field("target_points", min_length=1, description="PointCloud2 target (pair mode)")
+    slop_sec: float = Field(0.05, ge=0.0, description="pair mode: max stamp difference of a pair [s]")
+    sync_queue_size: int = Field(10, ge=1, le=1000, description="pair mode: messages kept waiting for a partner")
+    max_frame_gap_sec: float = Field(1.0, gt=0.0, description="consecutive mode: a larger gap restarts the "
+                                                              "odometry [s]")
+    diagnostics_period_sec: float = Field(1.0, gt=0.0, description="period of /diagnostics [s]")
     odom_topic: str = Field("odom", min_length=1, description="nav_msgs/Odometry output")
     transform_topic: str = Field("~/transform", min_length=1,
                                  description="TransformStamped of each registration (previous scan <- current)")

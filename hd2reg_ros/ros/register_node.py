@@ -1,4 +1,4 @@
-"""``register_node``: consecutive LiDAR frames in, odometry out, with the registration in a worker thread.
+"""``register_node``: LiDAR frames (consecutive or pairs) in, odometry / transforms out, from a worker thread.
 
 Thin over the core: the subscription callback only decodes, validates and enqueues; one worker thread runs
 ``Odometry.add`` and publishes. The ROS side spins a SingleThreadedExecutor (the MultiThreadedExecutor's latency is
@@ -11,7 +11,12 @@ Frames and stamps:
 - ``~/transform`` (TransformStamped): the frame-to-frame registration, parent = the previous scan, child = the
   current scan (``T_prev_curr``), both in the LiDAR frame; header.frame_id carries the cloud frame id with suffix
   ``_prev`` so parent and child differ.
+- pair mode: ``~/transform`` is target <- source per approximately synchronised pair: header.frame_id = the target
+  cloud's frame, child = the source cloud's frame (``_source`` appended when both are equal), stamp = source stamp.
 - Outputs carry the input cloud's header stamp, never ``now()``.
+- ``/diagnostics`` once per ``node.diagnostics_period_sec``: input rate, processing time, queue depth, drops,
+  rejects by reason, resets, last error. ``~/reset`` (std_srvs/Trigger) answers at once, also during inference:
+  the worker restarts the odometry before its next frame.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,13 +38,17 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from scipy.spatial.transform import Rotation
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
 
 from ..config import Config, describe, flatten
 from ..data.pointcloud2 import PointCloud2Error, decode_msg
 from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
 from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep
 from ..registration.factory import make_registrar
+from ..registration.preprocess import clean_cloud
+from .sync import ApproximateTimeSync
 
 try:  # tf2_msgs has no wheel here; broadcast TF only where a ROS install provides it.
     from tf2_msgs.msg import TFMessage
@@ -96,8 +106,14 @@ class RegisterNode(Node):
         nc = self.config.node
         self.odometry = Odometry(make_registrar(self.config), self.config)
         self.T_base_lidar = transform_from_pose(nc.extrinsic_base_lidar[:3], nc.extrinsic_base_lidar[3:])
-        self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0}
+        self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0, "resets": 0}
         self.reject_reasons: dict[str, int] = {}
+        self.last_error = ""
+        self._processing_ms: list[float] = []
+        self._received_at: list[float] = []
+        self._reset_requested = threading.Event()
+        self._last_stamp: int | None = None
+        self.sync = ApproximateTimeSync(int(nc.slop_sec * 1e9), nc.sync_queue_size)
         self._queue: queue.Queue[_Frame] = queue.Queue(maxsize=nc.queue_size)
         self._stop = threading.Event()
         self._prev: tuple[int, np.ndarray] | None = None  # (stamp_ns, T_odom_base)
@@ -105,16 +121,25 @@ class RegisterNode(Node):
         reliability = ReliabilityPolicy.RELIABLE if nc.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nc.qos_depth, reliability=reliability,
                          durability=DurabilityPolicy.VOLATILE)
-        self.sub = self.create_subscription(PointCloud2, nc.input_topic, self._on_cloud, qos)
+        if nc.mode == "pair":
+            self.subs = [self.create_subscription(PointCloud2, topic, lambda m, s=stream: self._on_pair_cloud(s, m),
+                                                  qos)
+                         for stream, topic in (("source", nc.source_topic), ("target", nc.target_topic))]
+        else:
+            self.subs = [self.create_subscription(PointCloud2, nc.input_topic, self._on_cloud, qos)]
         self.pub_odom = self.create_publisher(OdometryMsg, nc.odom_topic, 10)
         self.pub_tf_step = self.create_publisher(TransformStamped, nc.transform_topic, 10)
         self.pub_tf = self.create_publisher(TFMessage, "/tf", 100) if (TFMessage and nc.publish_tf) else None
         if nc.publish_tf and TFMessage is None:
             self.get_logger().warning("tf2_msgs is not importable: odometry is not broadcast on /tf")
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(nc.diagnostics_period_sec, self._publish_diagnostics)
+        self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._worker = threading.Thread(target=self._work, name="hd2reg-worker", daemon=True)
         self._worker.start()
-        self.get_logger().info(f"listening on {self.sub.topic_name}, publishing {self.pub_odom.topic_name} "
+        self.get_logger().info(f"{nc.mode} mode, listening on {[s.topic_name for s in self.subs]}, publishing "
+                               f"{self.pub_odom.topic_name} and {self.pub_tf_step.topic_name} "
                                f"({nc.odom_frame} -> {nc.base_frame or '<cloud frame>'})")
 
     # --- parameters -------------------------------------------------------------------------------------------
@@ -149,29 +174,48 @@ class RegisterNode(Node):
     # --- input side (executor thread) ---------------------------------------------------------------------------
     def _reject(self, reason: str) -> None:
         self.counters["rejected"] += 1
+        self.last_error = reason
         key = reason.split(" (")[0]
         self.reject_reasons[key] = self.reject_reasons.get(key, 0) + 1
         self.get_logger().warning(f"cloud rejected: {reason}", throttle_duration_sec=1.0)
 
-    def _on_cloud(self, msg: PointCloud2) -> None:
+    def _decode(self, msg: PointCloud2) -> _Frame | None:
         self.counters["received"] += 1
+        self._received_at = (self._received_at + [time.monotonic()])[-50:]
         try:
             cloud = decode_msg(msg)
         except PointCloud2Error as e:
             self._reject(f"malformed PointCloud2 ({e})")
+            return None
+        if cloud.n_nonfinite:
+            self.reject_reasons["non-finite points dropped"] = self.reject_reasons.get(
+                "non-finite points dropped", 0) + 1
+        return _Frame(stamp_to_ns(msg.header.stamp), msg.header.frame_id, cloud.xyz)
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        frame = self._decode(msg)
+        if frame is not None:
+            self._enqueue(frame)
+
+    def _on_pair_cloud(self, stream: str, msg: PointCloud2) -> None:
+        frame = self._decode(msg)
+        if frame is None:
             return
-        frame = _Frame(stamp_to_ns(msg.header.stamp), msg.header.frame_id, cloud.xyz)
+        for source, target, _, _ in self.sync.push(stream, frame.stamp_ns, frame):
+            self._enqueue((source, target))
+
+    def _enqueue(self, job) -> None:
         if self.config.node.offline:
             while not self._stop.is_set():
                 try:
-                    self._queue.put(frame, timeout=0.1)
+                    self._queue.put(job, timeout=0.1)
                     return
                 except queue.Full:
                     continue
             return
-        while True:  # live: drop the oldest queued frame, never the newest
+        while True:  # live: drop the oldest queued job, never the newest
             try:
-                self._queue.put_nowait(frame)
+                self._queue.put_nowait(job)
                 return
             except queue.Full:
                 try:
@@ -180,27 +224,104 @@ class RegisterNode(Node):
                 except queue.Empty:
                     pass
 
+    def _on_reset(self, request, response):
+        self._reset_requested.set()
+        response.success = True
+        response.message = "odometry restarts at the next frame"
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        recent = [t for t in self._received_at if now - t < 5.0]
+        rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
+        ms = self._processing_ms[-20:]
+        level = DiagnosticStatus.OK
+        if self.counters["rejected"] or self.counters["dropped"]:
+            level = DiagnosticStatus.WARN
+        if self.last_error.startswith("odometry lost"):
+            level = DiagnosticStatus.ERROR
+        values = {"mode": self.config.node.mode, "input_rate_hz": f"{rate:.2f}",
+                  "processing_ms": f"{(sum(ms) / len(ms)) if ms else 0.0:.1f}",
+                  "queue_depth": str(self._queue.qsize()), "last_error": self.last_error,
+                  **{k: str(v) for k, v in self.counters.items()},
+                  **{f"reject: {k}": str(v) for k, v in sorted(self.reject_reasons.items())},
+                  **{f"sync_{k}": str(v) for k, v in self.sync.stats.as_dict().items()}}
+        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: registration", hardware_id="hd2reg_ros",
+                                  message=self.last_error or "ok",
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
+
     # --- worker thread ----------------------------------------------------------------------------------------
     def _work(self) -> None:
         while not self._stop.is_set():
             try:
-                frame = self._queue.get(timeout=0.1)
+                job = self._queue.get(timeout=0.1)
             except queue.Empty:
                 continue
+            t0 = time.perf_counter()
             try:
-                step = self.odometry.add(frame.stamp_ns, frame.xyz)
+                if isinstance(job, tuple):
+                    self._register_pair(*job)
+                else:
+                    self._odometry_step(job)
             except Exception as e:  # a bug must not kill the worker silently: count it and go on
                 self._reject(f"internal error ({type(e).__name__}: {e})")
-                continue
             self.counters["processed"] += 1
-            if step.status == REJECTED:
-                self._reject(step.reason)
-                continue
-            if step.status == LOST:
-                self.get_logger().error(f"odometry lost: {step.reason}", throttle_duration_sec=1.0)
-            elif step.status != OK and step.reason:
-                self.get_logger().warning(f"frame {step.status}: {step.reason}", throttle_duration_sec=1.0)
-            self._publish(frame, step)
+            self._processing_ms = (self._processing_ms + [(time.perf_counter() - t0) * 1e3])[-50:]
+
+    def _restart(self, why: str) -> None:
+        self.odometry.reset()
+        self._prev = None
+        self.counters["resets"] += 1
+        self.reject_reasons[why] = self.reject_reasons.get(why, 0) + 1
+        self.get_logger().warning(f"odometry restarted: {why}")
+
+    def _odometry_step(self, frame: _Frame) -> None:
+        if self._reset_requested.is_set():
+            self._reset_requested.clear()
+            self._restart("reset requested")
+        elif self._last_stamp is not None and frame.stamp_ns <= self._last_stamp:
+            self._restart("stamp went backwards")
+        elif self._last_stamp is not None and \
+                frame.stamp_ns - self._last_stamp > self.config.node.max_frame_gap_sec * 1e9:
+            self._restart("gap beyond max_frame_gap_sec")
+        self._last_stamp = frame.stamp_ns
+        # A cloud with too few usable points is rejected here, not bridged by the odometry's prior: the node only
+        # publishes poses that some measurement supports.
+        n_usable = clean_cloud(frame.xyz, self.config.preprocess).n_points
+        if n_usable < self.config.preprocess.min_points:
+            self._reject(f"too few points ({n_usable})")
+            return
+        step = self.odometry.add(frame.stamp_ns, frame.xyz)
+        if step.status == REJECTED:
+            self._reject(step.reason)
+            return
+        if step.status == LOST:
+            self.last_error = f"odometry lost: {step.reason}"
+            self.get_logger().error(self.last_error, throttle_duration_sec=1.0)
+        elif step.status != OK and step.reason:
+            self.get_logger().warning(f"frame {step.status}: {step.reason}", throttle_duration_sec=1.0)
+        self._publish(frame, step)
+
+    def _register_pair(self, source: _Frame, target: _Frame) -> None:
+        pre = self.config.preprocess
+        src, tgt = clean_cloud(source.xyz, pre).xyz, clean_cloud(target.xyz, pre).xyz
+        for name, pts in (("source", src), ("target", tgt)):
+            if len(pts) < pre.min_points:
+                self._reject(f"too few {name} points ({len(pts)})")
+                return
+        result = self.odometry.registrar.register(src, tgt)
+        if not result.success:
+            self._reject(f"registration failed ({result.reason})")
+            return
+        msg = TransformStamped()
+        ns_to_stamp(source.stamp_ns, msg.header.stamp)
+        msg.header.frame_id = target.frame_id
+        msg.child_frame_id = source.frame_id if source.frame_id != target.frame_id else f"{source.frame_id}_source"
+        _fill_transform(msg, result.T_target_source)
+        self.pub_tf_step.publish(msg)
 
     def _publish(self, frame: _Frame, step: OdometryStep) -> None:
         nc = self.config.node

@@ -16,7 +16,10 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import TransformStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 
@@ -103,3 +106,117 @@ def test_consecutive_frames_in_odometry_out(ros_env, tmp_path):
         assert np.linalg.eigvalsh(cov).min() >= 0
     # Twist in the child frame: 1 m per 0.1 s forward.
     assert received[-1].twist.twist.linear.x == pytest.approx(STEP_M / 0.1, rel=0.05)
+
+
+def start_node(env, *params):
+    exe = Path(sys.executable).parent / "register_node"
+    args = [str(exe), "--ros-args", "-p", "node.offline:=true", "-p", "node.qos_reliability:=reliable"]
+    for p in params:
+        args += ["-p", p]
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop_node(node):
+    node.send_signal(signal.SIGINT)
+    try:
+        out, _ = node.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        node.kill()
+        out, _ = node.communicate()
+    return out
+
+
+def spin_until(tester, cond, timeout):
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        rclpy.spin_once(tester, timeout_sec=0.05)
+    return cond()
+
+
+def test_bad_input_is_counted_and_reset_answers(ros_env):
+    node = start_node(ros_env, "node.diagnostics_period_sec:=0.2")
+    scene = structured_scene(6)
+    rclpy.init()
+    odoms, diags = [], []
+    try:
+        tester = rclpy.create_node("tester_bad")
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub = tester.create_publisher(PointCloud2, "points", qos)
+        tester.create_subscription(Odometry, "odom", odoms.append, 10)
+        tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+        reset = tester.create_client(Trigger, "/register_node/reset")
+        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 20), "node did not come up"
+        base = 1_700_000_000_000_000_000
+        good = cloud_msg(scene, base)
+        malformed = cloud_msg(scene, base + 100_000_000)
+        malformed.data = bytes(malformed.data)[:-5]  # inconsistent size
+        nan_cloud = scene.copy()
+        nan_cloud[:] = np.nan
+        for msg in (good, malformed, cloud_msg(nan_cloud, base + 200_000_000), cloud_msg(scene[:0], base + 300_000_000),
+                    cloud_msg(scene, base + 400_000_000), cloud_msg(scene, base + 350_000_000)):
+            pub.publish(msg)
+            rclpy.spin_once(tester, timeout_sec=0.05)
+        # good, (malformed, NaN, empty: rejected), good, stamp backwards -> restart: 3 odometry messages.
+        assert spin_until(tester, lambda: len(odoms) >= 3, 60)
+        assert reset.wait_for_service(timeout_sec=5)
+        future = reset.call_async(Trigger.Request())
+        assert spin_until(tester, future.done, 5) and future.result().success
+        pub.publish(cloud_msg(scene, base + 500_000_000))
+
+        def counters():
+            if not diags:
+                return {}
+            return {kv.key: kv.value for kv in diags[-1].status[0].values}
+        assert spin_until(tester, lambda: len(odoms) >= 4 and counters().get("resets") == "2", 30), str(counters())
+        c = counters()
+        tester.destroy_node()
+    finally:
+        rclpy.shutdown()
+        out = stop_node(node)
+    assert node.returncode == 0, out
+    assert c["rejected"] == "3", c  # malformed, all-NaN, empty
+    assert c["reject: malformed PointCloud2"] == "1" and c["reject: too few points"] == "2"
+    assert c["reject: stamp went backwards"] == "1" and c["reject: reset requested"] == "1"
+    # Every good frame got an odometry message; after a restart the odometry starts again at the origin.
+    assert len(odoms) == 4
+    assert odoms[2].pose.pose.position.x == pytest.approx(0.0, abs=1e-9)
+    assert odoms[3].pose.pose.position.x == pytest.approx(0.0, abs=1e-9)
+
+
+def test_pair_mode_with_jitter_and_a_missing_partner(ros_env):
+    node = start_node(ros_env, "node.mode:=pair", "node.slop_sec:=0.02")
+    scene = structured_scene(8)
+    rclpy.init()
+    got: list[TransformStamped] = []
+    try:
+        tester = rclpy.create_node("tester_pair")
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub_s = tester.create_publisher(PointCloud2, "source_points", qos)
+        pub_t = tester.create_publisher(PointCloud2, "target_points", qos)
+        tester.create_subscription(TransformStamped, "/register_node/transform", got.append, 10)
+        assert spin_until(tester, lambda: pub_s.get_subscription_count() == 1 and pub_t.get_subscription_count() == 1,
+                          20)
+        base = 1_700_000_000_000_000_000
+        T = make_transform(np.eye(3), [1.5, -0.5, 0.0])  # target <- source
+        src = transform_points(invert(T), scene)
+        stamps = []
+        for k in range(3):
+            s_stamp = base + k * 100_000_000 + 7_000_000
+            if k != 1:  # frame 1's target never arrives
+                pub_t.publish(cloud_msg(scene, base + k * 100_000_000, "target_lidar"))
+            pub_s.publish(cloud_msg(src, s_stamp, "source_lidar"))
+            stamps.append(s_stamp)
+            rclpy.spin_once(tester, timeout_sec=0.05)
+        assert spin_until(tester, lambda: len(got) >= 2, 60)
+        spin_until(tester, lambda: False, 1.0)  # nothing more may arrive
+        tester.destroy_node()
+    finally:
+        rclpy.shutdown()
+        out = stop_node(node)
+    assert node.returncode == 0, out
+    assert len(got) == 2, out
+    assert [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in got] == [stamps[0], stamps[2]]
+    for m in got:
+        assert m.header.frame_id == "target_lidar" and m.child_frame_id == "source_lidar"
+        t = m.transform.translation
+        np.testing.assert_allclose([t.x, t.y, t.z], [1.5, -0.5, 0.0], atol=0.05)
