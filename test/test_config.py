@@ -46,6 +46,9 @@ def test_overrides_are_validated():
 def test_shipped_yaml_matches_the_schema():
     from pathlib import Path
 
+    from hd2reg_ros.config import load_train_config
+
     for path in (Path(__file__).resolve().parents[1] / "config").glob("*.yaml"):
-        load_config(path)  # unknown keys or bad values raise
+        # unknown keys or bad values raise
+        (load_train_config if path.name.startswith("train") else load_config)(path)
     assert load_config(Path(__file__).resolve().parents[1] / "config" / "register_node.yaml") == Config()
