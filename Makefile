@@ -26,11 +26,15 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# Demo: synthetic sequence -> ROS 2 bag -> register_node over DDS (replayed lock-step) -> metrics + trajectory PNG.
+BACKEND ?= fpfh
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(BIN)/hd2reg synth $(DEMO)/kitti --frames $(FRAMES) --seed 7 --sequence 00
 	$(BIN)/hd2reg bag $(DEMO)/kitti/sequences/00 $(DEMO)/bag --storage mcap
-	$(BIN)/hd2reg odometry $(DEMO)/bag --out $(DEMO)/odometry_fpfh --backend fpfh
+	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_LOG_DIR=$(CURDIR)/$(DEMO)/ros_log \
+	  $(BIN)/hd2reg replay $(DEMO)/bag --out $(DEMO)/node_$(BACKEND) --as-fast-as-processed --spawn-node \
+	  --backend $(BACKEND) --params-file config/register_node.yaml
 
 clean:
 	rm -rf $(DEMO) build install log .pytest_cache

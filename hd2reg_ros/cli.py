@@ -155,6 +155,16 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .ros.replay import replay
+
+    replay(args.bag, args.out, topic=args.topic, node_topic=args.node_topic, odom_topic=args.odom_topic,
+           rate=None if args.as_fast_as_processed else args.rate, frame_timeout=args.frame_timeout,
+           spawn_node=args.spawn_node, params_file=args.params_file, backend=args.backend,
+           checkpoint=args.checkpoint, progress=not args.quiet)
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from .config import load_train_config
     from .train.trainer import Trainer
@@ -297,6 +307,23 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--quiet", action="store_true")
     bm.set_defaults(func=cmd_benchmark)
 
+    rp = sub.add_parser("replay", help="play a bag over DDS into register_node and record its odometry")
+    rp.add_argument("bag")
+    rp.add_argument("--out", required=True, help="poses, metrics.json, trajectory.png like `hd2reg odometry`")
+    timing = rp.add_mutually_exclusive_group()
+    timing.add_argument("--rate", type=float, default=1.0, help="bag time scale (1 = real time)")
+    timing.add_argument("--as-fast-as-processed", action="store_true", help="next cloud when the node answered")
+    rp.add_argument("--topic", default=None, help="cloud topic in the bag (auto when unique)")
+    rp.add_argument("--node-topic", default="points", help="topic the node subscribes")
+    rp.add_argument("--odom-topic", default="odom")
+    rp.add_argument("--frame-timeout", type=float, default=30.0, help="seconds to wait for one answer")
+    rp.add_argument("--spawn-node", action="store_true", help="start register_node for the replay")
+    rp.add_argument("--params-file", default=None, help="parameters of the spawned node")
+    rp.add_argument("--backend", choices=["fpfh", "hd2reg"], default="fpfh", help="backend of the spawned node")
+    rp.add_argument("--checkpoint", default=None, help="model of the spawned node")
+    rp.add_argument("--quiet", action="store_true")
+    rp.set_defaults(func=cmd_replay)
+
     t = sub.add_parser("train", help="train the HD2Reg network (resumable, CPU or CUDA)")
     t.add_argument("--config", default=None, help="training YAML, e.g. config/train_lidar.yaml")
     t.add_argument("--out", required=True, help="run folder: last.pt, best.pt, train_log.jsonl")
@@ -333,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (FileNotFoundError, ValueError, KeyError) as e:
+    except (FileNotFoundError, ValueError, KeyError, RuntimeError) as e:
         print(f"hd2reg {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -1,0 +1,116 @@
+"""``hd2reg replay BAG``: play a bag's clouds over DDS into a running ``register_node`` and record its odometry.
+
+Clouds go out as the bag's raw CDR bytes (``Publisher.publish(bytes)``), never re-serialised. ``--as-fast-as-
+processed`` publishes the next cloud when the node has answered the previous one (or after ``--frame-timeout``, the
+frame then counts as unanswered); ``--rate R`` keeps the bag's timing scaled by R. What the node publishes is
+written in the same files as ``hd2reg odometry`` (poses, metrics.json with the bag's ground truth, trajectory.png).
+``--spawn-node`` starts the node itself (offline mode, reliable QoS, poses of the LiDAR frame).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _start_node(params_file: str | None, backend: str, checkpoint: str | None, topic: str) -> subprocess.Popen:
+    exe = Path(sys.executable).parent / "register_node"
+    args = [str(exe), "--ros-args"]
+    if params_file:
+        args += ["--params-file", params_file]
+    args += ["-p", "node.offline:=true", "-p", "node.qos_reliability:=reliable", "-p", "node.base_frame:=''",
+             "-p", f"node.input_topic:={topic}", "-p", f"registration.backend:={backend}"]
+    if checkpoint:
+        args += ["-p", f"hd2reg.checkpoint:={checkpoint}"]
+    return subprocess.Popen(args, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_topic: str = "points",
+           odom_topic: str = "odom", rate: float | None = None, frame_timeout: float = 30.0,
+           spawn_node: bool = False, params_file: str | None = None, backend: str = "fpfh",
+           checkpoint: str | None = None, progress: bool = True) -> dict:
+    import rclpy
+    from nav_msgs.msg import Odometry as OdometryMsg
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    from tqdm import tqdm
+
+    from ..data.bag import iter_raw
+    from ..data.sequence_source import open_sequence
+    from ..eval.odometry_report import format_metrics_table, write_odometry_outputs
+    from ..geometry.se3 import invert, transform_from_pose
+
+    source = open_sequence(bag, topic)
+    stamps = [s for s, _ in source.frames()]
+    raw = [data for _, data, _ in iter_raw(bag, source.topic)]
+    node_proc = _start_node(params_file, backend, checkpoint, node_topic) if spawn_node else None
+    rclpy.init()
+    received: dict[int, np.ndarray] = {}
+    latency_ms: dict[int, float] = {}
+    sent_at: dict[int, float] = {}
+    try:
+        client = rclpy.create_node("hd2reg_replay")
+
+        def on_odom(msg: OdometryMsg) -> None:
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            received[stamp] = transform_from_pose([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+            if stamp in sent_at:
+                latency_ms[stamp] = (time.monotonic() - sent_at[stamp]) * 1e3
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub = client.create_publisher(PointCloud2, node_topic, qos)
+        client.create_subscription(OdometryMsg, odom_topic, on_odom, 50)
+        deadline = time.monotonic() + 60.0
+        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            rclpy.spin_once(client, timeout_sec=0.1)
+        if pub.get_subscription_count() == 0:
+            raise RuntimeError(f"no register_node subscribed to {node_topic!r} within 60 s")
+        t_start, bag_start = time.monotonic(), stamps[0]
+        for stamp, data in tqdm(list(zip(stamps, raw)), disable=not progress, unit="cloud", desc="replay"):
+            if rate:
+                wait_until = t_start + (stamp - bag_start) * 1e-9 / rate
+                while time.monotonic() < wait_until:
+                    rclpy.spin_once(client, timeout_sec=max(0.0, min(0.05, wait_until - time.monotonic())))
+            sent_at[stamp] = time.monotonic()
+            pub.publish(data)
+            if not rate:  # lock-step: wait for the answer to this cloud
+                limit = time.monotonic() + frame_timeout
+                while stamp not in received and time.monotonic() < limit:
+                    rclpy.spin_once(client, timeout_sec=0.05)
+        limit = time.monotonic() + frame_timeout
+        while len(received) < len(stamps) and time.monotonic() < limit and rate:
+            rclpy.spin_once(client, timeout_sec=0.05)
+        client.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+        if node_proc is not None:
+            node_proc.send_signal(signal.SIGINT)
+            try:
+                node_proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                node_proc.kill()
+
+    kept = [i for i, s in enumerate(stamps) if s in received]
+    if not kept:
+        raise RuntimeError("the node published no odometry for the replayed clouds")
+    poses = np.array([received[stamps[i]] for i in kept])
+    poses = invert(poses[0]) @ poses
+    gt = None
+    if source.gt_poses_lidar is not None:
+        gt = source.gt_poses_lidar[kept]
+        gt = invert(gt[0]) @ gt
+    metrics = write_odometry_outputs(out, np.array([stamps[i] for i in kept], dtype=np.int64), poses, gt, None,
+                                     np.array([latency_ms.get(stamps[i], np.nan) for i in kept]),
+                                     extra={"backend": f"register_node ({backend}) over DDS", "input": str(bag),
+                                            "clouds_sent": len(stamps), "odometry_received": len(kept)})
+    if progress:
+        print(format_metrics_table(metrics))
+        print(f"{len(kept)}/{len(stamps)} clouds answered; wrote {Path(out).resolve()}")
+    return metrics
