@@ -1,8 +1,9 @@
 """Validation of a model on held-out pairs: feature-match recall, inlier ratio and registration recall.
 
-Per pair: keypoints sampled from each cloud (uniformly, so an untrained detector does not bias the descriptor
-figures), F^H nearest-neighbour matches, inlier ratio at ``inlier_threshold``, then correspondence RANSAC on those
-matches for RRE/RTE (KITTI thresholds 5 deg / 2 m for RR).
+Per pair: source keypoints sampled uniformly (so an untrained detector does not bias the descriptor figures), each
+matched to its F^H nearest neighbour among *all* target points (two independent keypoint samples would rarely
+contain true partners and cap the inlier ratio far below 1), the inlier ratio at ``inlier_threshold``, then
+correspondence RANSAC on those matches for RRE/RTE (KITTI thresholds 5 deg / 2 m for RR).
 """
 
 from __future__ import annotations
@@ -34,14 +35,12 @@ def validate(model: torch.nn.Module, batches, device: torch.device, *, keypoints
         src, tgt = batch.src.cpu().numpy().astype(np.float64), batch.tgt.cpu().numpy().astype(np.float64)
         T_gt = batch.T_tgt_src.cpu().numpy()
         i_s = np.sort(rng.choice(len(src), min(keypoints, len(src)), replace=False))
-        i_t = np.sort(rng.choice(len(tgt), min(keypoints, len(tgt)), replace=False))
-        pairs = descriptor_matches(f[:ns][i_s], f[ns:][i_t], mutual=False)
-        ks, kt = src[i_s][pairs[:, 0]], tgt[i_t][pairs[:, 1]]
+        pairs = descriptor_matches(f[:ns][i_s], f[ns:], mutual=False)
+        ks, kt = src[i_s][pairs[:, 0]], tgt[pairs[:, 1]]
         ir = float(np.mean(np.linalg.norm(transform_points(T_gt, ks) - kt, axis=1) < inlier_threshold)) \
             if len(pairs) else 0.0
         irs.append(ir)
-        match = ransac_on_correspondences(src[i_s], tgt[i_t], pairs, ransac_distance, max_iterations=20_000,
-                                          seed=seed)
+        match = ransac_on_correspondences(src[i_s], tgt, pairs, ransac_distance, max_iterations=20_000, seed=seed)
         rre, rte = pair_errors(match.T_target_source, T_gt)
         rres.append(rre)
         rtes.append(rte)
