@@ -198,6 +198,24 @@ def describe(model: type[BaseModel] | None = None, prefix: str = "") -> dict[str
     return out
 
 
+def bounds(model: type[BaseModel] | None = None, prefix: str = "") -> dict[str, tuple[float | None, float | None]]:
+    """``{"group.key": (lower, upper)}`` for numeric leaves with declared limits (None = unbounded side)."""
+    model = model or Config
+    out: dict[str, tuple[float | None, float | None]] = {}
+    for name, info in model.model_fields.items():
+        ann = info.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            out.update(bounds(ann, f"{prefix}{name}."))
+            continue
+        lo = hi = None
+        for m in info.metadata:
+            lo = getattr(m, "ge", getattr(m, "gt", lo))
+            hi = getattr(m, "le", getattr(m, "lt", hi))
+        if lo is not None or hi is not None:
+            out[f"{prefix}{name}"] = (lo, hi)
+    return out
+
+
 def flatten(config: BaseModel, prefix: str = "") -> dict[str, Any]:
     """``{"group.key": value}`` for every leaf of the schema (the ROS parameter names)."""
     out: dict[str, Any] = {}

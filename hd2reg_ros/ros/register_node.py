@@ -36,13 +36,13 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from scipy.spatial.transform import Rotation
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from ..config import Config, describe, flatten
+from ..config import Config, bounds, describe, flatten
 from ..data.pointcloud2 import PointCloud2Error, decode_msg
 from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
 from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep
@@ -144,14 +144,27 @@ class RegisterNode(Node):
 
     # --- parameters -------------------------------------------------------------------------------------------
     def _declare_parameters(self) -> None:
-        defaults, docs = flatten(Config()), describe()
+        defaults, docs, limits = flatten(Config()), describe(), bounds()
         for name, value in defaults.items():
             read_only = name.startswith(READ_ONLY_PREFIXES)
             descriptor = ParameterDescriptor(description=docs[name], read_only=read_only)
+            if name in limits and isinstance(value, (int, float)) and not isinstance(value, bool):
+                lo, hi = limits[name]
+                if isinstance(value, int):
+                    descriptor.integer_range = [IntegerRange(from_value=int(lo if lo is not None else -2 ** 62),
+                                                             to_value=int(hi if hi is not None else 2 ** 62), step=0)]
+                else:
+                    descriptor.floating_point_range = [FloatingPointRange(
+                        from_value=float(lo if lo is not None else -1e300),
+                        to_value=float(hi if hi is not None else 1e300), step=0.0)]
             if isinstance(value, list):
                 self.declare_parameter(name, [float(v) for v in value], descriptor)
             else:
                 self.declare_parameter(name, value, descriptor)
+        # rclpy silently ignores overrides (params file, -p) of undeclared names: say so, they are typos.
+        unknown = sorted(set(self._parameter_overrides) - set(defaults) - {"use_sim_time"})
+        for name in unknown:
+            self.get_logger().warning(f"unknown parameter {name!r} ignored (see `hd2reg config` for the names)")
 
     def _read_config(self, overrides: dict | None = None) -> Config:
         flat = {name: self.get_parameter(name).value for name in flatten(Config())}

@@ -220,3 +220,13 @@ def test_pair_mode_with_jitter_and_a_missing_partner(ros_env):
         assert m.header.frame_id == "target_lidar" and m.child_frame_id == "source_lidar"
         t = m.transform.translation
         np.testing.assert_allclose([t.x, t.y, t.z], [1.5, -0.5, 0.0], atol=0.05)
+
+
+def test_invalid_values_are_refused_and_unknown_keys_warned(ros_env):
+    bad = start_node(ros_env, "fpfh.voxel_size:=-1.0")
+    out, _ = bad.communicate(timeout=30)
+    assert bad.returncode == 2 and "fpfh.voxel_size" in out
+    typo = start_node(ros_env, "fpfh.voxl:=0.3")
+    time.sleep(3.0)
+    out = stop_node(typo)
+    assert typo.returncode == 0 and "unknown parameter 'fpfh.voxl'" in out
