@@ -8,6 +8,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -227,6 +228,15 @@ def test_invalid_values_are_refused_and_unknown_keys_warned(ros_env):
     out, _ = bad.communicate(timeout=30)
     assert bad.returncode == 2 and "fpfh.voxel_size" in out
     typo = start_node(ros_env, "fpfh.voxl:=0.3")
-    time.sleep(3.0)
-    out = stop_node(typo)
-    assert typo.returncode == 0 and "unknown parameter 'fpfh.voxl'" in out
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(typo.stdout.readline, "")), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 30
+    while not any("listening on" in line for line in lines) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    typo.send_signal(signal.SIGINT)
+    typo.wait(timeout=10)
+    reader.join(timeout=5)
+    out = "".join(lines)
+    assert typo.returncode == 0, out
+    assert "unknown parameter 'fpfh.voxl'" in out
