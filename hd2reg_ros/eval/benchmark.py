@@ -59,8 +59,12 @@ class Benchmark:
         if checkpoint:
             ours["hd2reg.checkpoint"] = checkpoint
         self.configs = {"HD2Reg (ours)": base.with_overrides(ours),
+                        "HD2Reg + GICP refine": base.with_overrides({**ours, "hd2reg.refine": "gicp"}),
                         "FPFH+RANSAC+ICP": base.with_overrides({"registration.backend": "fpfh"})}
         self.registrars = {name: make_registrar(c) for name, c in self.configs.items()}
+        # The refined variant shares the network with the plain one (one model in memory, same weights).
+        plain, refined = self.registrars["HD2Reg (ours)"], self.registrars["HD2Reg + GICP refine"]
+        refined.model, refined.model_config = plain.model, plain.model_config
         self.odometry_rows: list[dict] = []
         self.pair_rows: list[dict] = []
         self.real_rows: list[dict] = []
@@ -87,7 +91,8 @@ class Benchmark:
 
         methods = {name: None for name in self.configs} | {"KISS-ICP": KissIcpOdometry, "small_gicp": SmallGicpOdometry}
         for name, peer in methods.items():
-            out = self.work / "odometry" / seq_dir.name / f"{name.split()[0].lower()}_step{step}"
+            slug = "".join(ch if ch.isalnum() else "_" for ch in name.lower()).strip("_")
+            out = self.work / "odometry" / seq_dir.name / f"{slug}_step{step}"
             if peer is None:
                 config = self.configs[name].with_overrides({"odometry.step": step})
                 run = run_sequence(Odometry(self.registrars[name], config), frames(), total=len(idx),
