@@ -61,54 +61,6 @@ def ros_env(tmp_path):
             os.environ[k] = v
 
 
-def test_consecutive_frames_in_odometry_out(ros_env, tmp_path):
-    exe = Path(sys.executable).parent / "register_node"
-    node = subprocess.Popen([str(exe), "--ros-args", "-p", "node.offline:=true", "-p",
-                             "node.qos_reliability:=reliable", "-p", "node.base_frame:=base_link"],
-                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    scene = structured_scene(5)
-    rclpy.init()
-    received: list[Odometry] = []
-    try:
-        tester = rclpy.create_node("tester")
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        pub = tester.create_publisher(PointCloud2, "points", qos)
-        tester.create_subscription(Odometry, "odom", received.append, 10)
-        deadline = time.monotonic() + 20
-        while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
-            rclpy.spin_once(tester, timeout_sec=0.1)
-        assert pub.get_subscription_count() == 1, "node did not come up"
-        stamps = [1_700_000_000_000_000_000 + i * 100_000_000 for i in range(N_FRAMES)]
-        for i, stamp in enumerate(stamps):
-            T_world_lidar = make_transform(np.eye(3), [STEP_M * i, 0.0, 0.0])
-            pub.publish(cloud_msg(transform_points(invert(T_world_lidar), scene), stamp))
-            rclpy.spin_once(tester, timeout_sec=0.05)
-        deadline = time.monotonic() + 60
-        while len(received) < N_FRAMES and time.monotonic() < deadline:
-            rclpy.spin_once(tester, timeout_sec=0.1)
-        tester.destroy_node()
-    finally:
-        rclpy.shutdown()
-        node.send_signal(signal.SIGINT)
-        try:
-            out, _ = node.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            node.kill()
-            out, _ = node.communicate()
-    assert node.returncode == 0, out
-    assert len(received) == N_FRAMES, out
-    assert [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in received] == stamps
-    assert all(m.header.frame_id == "odom" and m.child_frame_id == "base_link" for m in received)
-    xs = [m.pose.pose.position.x for m in received]
-    np.testing.assert_allclose(xs, [STEP_M * i for i in range(N_FRAMES)], atol=0.05)
-    for m in received:
-        cov = np.array(m.pose.covariance).reshape(6, 6)
-        np.testing.assert_allclose(cov, cov.T)
-        assert np.linalg.eigvalsh(cov).min() >= 0
-    # Twist in the child frame: 1 m per 0.1 s forward.
-    assert received[-1].twist.twist.linear.x == pytest.approx(STEP_M / 0.1, rel=0.05)
-
-
 def start_node(env, *params):
     exe = Path(sys.executable).parent / "register_node"
     args = [str(exe), "--ros-args", "-p", "node.offline:=true", "-p", "node.qos_reliability:=reliable"]
@@ -132,6 +84,41 @@ def spin_until(tester, cond, timeout):
     while not cond() and time.monotonic() < deadline:
         rclpy.spin_once(tester, timeout_sec=0.05)
     return cond()
+
+
+def test_consecutive_frames_in_odometry_out(ros_env, tmp_path):
+    node = start_node(ros_env, "node.base_frame:=base_link")
+    scene = structured_scene(5)
+    rclpy.init()
+    received: list[Odometry] = []
+    try:
+        tester = rclpy.create_node("tester")
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub = tester.create_publisher(PointCloud2, "points", qos)
+        tester.create_subscription(Odometry, "odom", received.append, 10)
+        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 20), "node did not come up"
+        stamps = [1_700_000_000_000_000_000 + i * 100_000_000 for i in range(N_FRAMES)]
+        for i, stamp in enumerate(stamps):
+            T_world_lidar = make_transform(np.eye(3), [STEP_M * i, 0.0, 0.0])
+            pub.publish(cloud_msg(transform_points(invert(T_world_lidar), scene), stamp))
+            rclpy.spin_once(tester, timeout_sec=0.05)
+        spin_until(tester, lambda: len(received) >= N_FRAMES, 60)
+        tester.destroy_node()
+    finally:
+        rclpy.shutdown()
+        out = stop_node(node)
+    assert node.returncode == 0, out
+    assert len(received) == N_FRAMES, out
+    assert [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in received] == stamps
+    assert all(m.header.frame_id == "odom" and m.child_frame_id == "base_link" for m in received)
+    xs = [m.pose.pose.position.x for m in received]
+    np.testing.assert_allclose(xs, [STEP_M * i for i in range(N_FRAMES)], atol=0.05)
+    for m in received:
+        cov = np.array(m.pose.covariance).reshape(6, 6)
+        np.testing.assert_allclose(cov, cov.T)
+        assert np.linalg.eigvalsh(cov).min() >= 0
+    # Twist in the child frame: 1 m per 0.1 s forward.
+    assert received[-1].twist.twist.linear.x == pytest.approx(STEP_M / 0.1, rel=0.05)
 
 
 def test_bad_input_is_counted_and_reset_answers(ros_env):
