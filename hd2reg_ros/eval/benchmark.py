@@ -89,7 +89,9 @@ class Benchmark:
             for i in idx:
                 yield int(seq.times_ns[i]), seq.scan(i)[0]
 
-        methods = {name: None for name in self.configs} | {"KISS-ICP": KissIcpOdometry, "small_gicp": SmallGicpOdometry}
+        # The GICP-refined variant is judged on pairs and real scans only (it doubles the odometry run time).
+        methods = {name: None for name in self.configs if "refine" not in name} | {
+            "KISS-ICP": KissIcpOdometry, "small_gicp": SmallGicpOdometry}
         for name, peer in methods.items():
             slug = "".join(ch if ch.isalnum() else "_" for ch in name.lower()).strip("_")
             out = self.work / "odometry" / seq_dir.name / f"{slug}_step{step}"
