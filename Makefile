@@ -27,7 +27,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # Demo: synthetic sequence -> ROS 2 bag -> register_node over DDS (replayed lock-step) -> metrics + trajectory PNG.
-BACKEND ?= fpfh
+BACKEND ?= hd2reg
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(BIN)/hd2reg synth $(DEMO)/kitti --frames $(FRAMES) --seed 7 --sequence 00

@@ -8,7 +8,7 @@ register_node:
       max_points: 0
       min_points: 200
     registration:
-      backend: fpfh
+      backend: hd2reg
       seed: 0
       threads: 0
     fpfh:

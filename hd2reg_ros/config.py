@@ -54,10 +54,13 @@ class OdometryConfig(_Section):
     """Consecutive-frame odometry: validation against a constant-velocity prior, and bridging of rejected frames."""
 
     step: int = Field(1, ge=1, description="register every K-th frame")
-    max_translation_m: float = Field(5.0, gt=0.0, description="per registered step, larger motion is implausible [m]")
-    max_rotation_deg: float = Field(20.0, gt=0.0, description="per registered step, larger rotation is implausible")
+    max_translation_m: float = Field(5.0, gt=0.0, description="per input frame (times step), larger motion is "
+                                                              "implausible [m]")
+    max_rotation_deg: float = Field(20.0, gt=0.0, description="per input frame (times step), larger rotation is "
+                                                              "implausible [deg]")
     max_prior_deviation_m: float = Field(2.0, gt=0.0,
-                                         description="reject results farther than this from the motion prior [m]")
+                                         description="per input frame (times step), reject results farther than "
+                                                     "this from the motion prior [m]")
     max_bridged_frames: int = Field(3, ge=0,
                                     description="consecutive rejected frames bridged by the motion prior before "
                                                 "the odometry reports itself lost")
@@ -123,7 +126,8 @@ class HD2RegConfig(_Section):
 
 
 class RegistrationConfig(_Section):
-    backend: Literal["fpfh", "hd2reg"] = Field("fpfh", description="registration engine")
+    backend: Literal["fpfh", "hd2reg"] = Field("hd2reg", description="registration engine: the HD2Reg model "
+                                                                     "(shipped) or the classical FPFH baseline")
     seed: int = Field(0, ge=0, description="seed of every random choice (RANSAC sampling)")
     threads: int = Field(0, ge=0, description="CPU threads for neighbour searches (0 = all)")
 

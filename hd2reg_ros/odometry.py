@@ -122,6 +122,7 @@ class Odometry:
 
     def _implausible(self, T: np.ndarray, predicted: np.ndarray, gap: int) -> str:
         c = self.config.odometry
+        gap = gap * c.step  # the limits are per input frame; with ``step`` K a registered step spans K frames
         dist = float(np.linalg.norm(T[:3, 3]))
         if dist > c.max_translation_m * gap:
             return f"implausible translation {dist:.2f} m over {gap} frame(s)"

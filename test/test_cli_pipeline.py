@@ -33,7 +33,7 @@ def test_bag_holds_every_frame_and_ground_truth(sequence):
 def test_odometry_on_bag_writes_all_outputs(sequence, capsys):
     root, _ = sequence
     out = root / "odom_bag"
-    assert main(["odometry", str(root / "bag"), "--out", str(out), "--quiet"]) == 0
+    assert main(["odometry", str(root / "bag"), "--out", str(out), "--backend", "fpfh", "--quiet"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert KEYS <= set(metrics)
     assert metrics["frames"] == FRAMES and metrics["backend"] == "fpfh"
@@ -49,7 +49,7 @@ def test_odometry_on_bag_writes_all_outputs(sequence, capsys):
 def test_odometry_on_kitti_folder_with_step(sequence):
     root, seq = sequence
     out = root / "odom_kitti"
-    assert main(["odometry", str(seq), "--out", str(out), "--step", "2", "--quiet"]) == 0
+    assert main(["odometry", str(seq), "--out", str(out), "--step", "2", "--backend", "fpfh", "--quiet"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frames"] == FRAMES // 2 and metrics["step"] == 2
     assert metrics["pose_convention"].startswith("cam0")

@@ -157,15 +157,14 @@ class Benchmark:
                  "(segments as listed: 100-800 m, or 10-80 m when a sequence is shorter than 100 m), in the "
                  "camera-0 convention like KITTI. Times are per frame / per pair on this machine.", "",
                  "## Odometry", "",
-                 "| sequence | step | method | drift % | rot. drift deg/100 m | ATE m | ms/frame | frame status |",
-                 "|---|---|---|---|---|---|---|---|"]
+                 "| sequence | step | method | drift % | rot. drift deg/100 m | segments m | ATE m | ms/frame | "
+                 "frame status |", "|---|---|---|---|---|---|---|---|---|"]
         for r in self.odometry_rows:
+            seg = r.get("drift_lengths_m") or []
+            seg = f"{seg[0]}-{seg[-1]}" if len(seg) > 1 else (str(seg[0]) if seg else "n/a")
             lines.append(f"| {r['sequence']} | {r['step']} | {r['method']} | {_fmt(r.get('drift_t_pct'), '.2f')} | "
-                         f"{_fmt(r.get('drift_r_deg_per_100m'), '.3f')} | {_fmt(r.get('ate_m'), '.3f')} | "
-                         f"{_fmt(r.get('mean_ms'), '.0f')} | {r['status']} |")
-        if self.odometry_rows:
-            lengths = self.odometry_rows[0].get("drift_lengths_m") or []
-            lines += ["", f"Drift segments: {lengths} m."]
+                         f"{_fmt(r.get('drift_r_deg_per_100m'), '.3f')} | {seg} | {_fmt(r.get('ate_m'), '.3f')} | "
+                         f"{_fmt(r.get('mean_ms'), '.0f')} | {r.get('status', '')} |")
         lines += ["", "## KITTI-protocol pairs (~10 m apart)", "",
                   "| sequence | method | pairs | RR | RRE mean deg | RTE mean m | RRE median | RTE median | ms/pair | "
                   "reported failures |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -184,6 +183,16 @@ class Benchmark:
                              f"{r['ms']:.0f} | {r['success']}{' (' + r['reason'] + ')' if r['reason'] else ''} |")
             lines.append("")
         return "\n".join(lines)
+
+
+def render(results_json: str | Path, out_md: str | Path, command: str) -> Path:
+    """Rewrite the markdown from a finished run's ``benchmark.json`` (no recomputation)."""
+    data = json.loads(Path(results_json).read_text(encoding="utf-8"))
+    bench = Benchmark.__new__(Benchmark)
+    bench.odometry_rows, bench.pair_rows, bench.real_rows = data["odometry"], data["pairs"], data["real"]
+    out_md = Path(out_md)
+    out_md.write_text(bench.markdown(command) + "\n", encoding="utf-8")
+    return out_md
 
 
 def run_benchmark(out_md: str | Path, work: str | Path, checkpoint: str | None = None, frames: int = 100,

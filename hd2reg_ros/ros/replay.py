@@ -33,7 +33,7 @@ def _start_node(params_file: str | None, backend: str, checkpoint: str | None, t
 
 def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_topic: str = "points",
            odom_topic: str = "odom", rate: float | None = None, frame_timeout: float = 30.0,
-           spawn_node: bool = False, params_file: str | None = None, backend: str = "fpfh",
+           spawn_node: bool = False, params_file: str | None = None, backend: str = "hd2reg",
            checkpoint: str | None = None, progress: bool = True) -> dict:
     import rclpy
     from nav_msgs.msg import Odometry as OdometryMsg

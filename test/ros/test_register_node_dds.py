@@ -63,7 +63,9 @@ def ros_env(tmp_path):
 
 def start_node(env, *params):
     exe = Path(sys.executable).parent / "register_node"
-    args = [str(exe), "--ros-args", "-p", "node.offline:=true", "-p", "node.qos_reliability:=reliable"]
+    # The node mechanics are tested with the classical backend: deterministic and independent of the model.
+    args = [str(exe), "--ros-args", "-p", "node.offline:=true", "-p", "node.qos_reliability:=reliable",
+            "-p", "registration.backend:=fpfh"]
     for p in params:
         args += ["-p", p]
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

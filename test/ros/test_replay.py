@@ -30,8 +30,8 @@ def test_replay_matches_offline_odometry(tmp_path, ros_env):
     bag = tmp_path / "bag"
     assert main(["bag", str(tmp_path / "kitti" / "sequences" / "00"), str(bag)]) == 0
     assert main(["replay", str(bag), "--out", str(tmp_path / "replay"), "--as-fast-as-processed", "--spawn-node",
-                 "--quiet"]) == 0
-    assert main(["odometry", str(bag), "--out", str(tmp_path / "offline"), "--quiet"]) == 0
+                 "--backend", "fpfh", "--quiet"]) == 0
+    assert main(["odometry", str(bag), "--out", str(tmp_path / "offline"), "--backend", "fpfh", "--quiet"]) == 0
     metrics = json.loads((tmp_path / "replay" / "metrics.json").read_text())
     assert metrics["clouds_sent"] == metrics["odometry_received"] == FRAMES
     s_replay, p_replay = read_tum_poses(tmp_path / "replay" / "poses_tum.txt")
