@@ -194,24 +194,17 @@ def cmd_model_info(args: argparse.Namespace) -> int:
 
 
 def cmd_features(args: argparse.Namespace) -> int:
-    import torch
-
+    from .config import Config
     from .data.cloud_io import read_points
-    from .geometry.subsample import grid_subsample
-    from .model.checkpoint import load_checkpoint, model_from_checkpoint
-    from .model.pyramid import build_pyramid
+    from .registration.hd2reg_registrar import HD2RegRegistrar
 
-    model, mc = model_from_checkpoint(load_checkpoint(args.checkpoint))
-    src = grid_subsample(read_points(args.src)[0], mc.first_voxel)
-    tgt = grid_subsample(read_points(args.tgt)[0], mc.first_voxel)
-    pyramid = build_pyramid(src, tgt, mc.num_layers, mc.first_voxel, mc.conv_radius, mc.neighbor_limits)
-    with torch.no_grad():
-        out = model(pyramid)
-    ns = len(src)
+    registrar = HD2RegRegistrar(Config().with_overrides({"hd2reg.checkpoint": args.checkpoint}))
+    src = registrar.prepare(read_points(args.src)[0]).points
+    tgt = registrar.prepare(read_points(args.tgt)[0]).points
+    out_src, out_tgt, _ = registrar.features(src, tgt)  # the same voxelise -> pyramid -> network as registration
     arrays = {"src_points": src.astype(np.float32), "tgt_points": tgt.astype(np.float32)}
-    for key, value in out.items():
-        v = value.numpy()
-        arrays[f"src_{key}"], arrays[f"tgt_{key}"] = v[:ns], v[ns:]
+    for key in out_src:
+        arrays[f"src_{key}"], arrays[f"tgt_{key}"] = out_src[key].astype(np.float32), out_tgt[key].astype(np.float32)
     np.savez_compressed(args.out, **arrays)
     print(f"wrote {args.out}: " + ", ".join(f"{k} {v.shape}" for k, v in arrays.items()))
     return 0

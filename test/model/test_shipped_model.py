@@ -46,3 +46,21 @@ def test_shipped_model_registers_a_synthetic_pair(held_out_pair):
     assert rre_deg(result.T_target_source, s.T_tgt_src) < 1.0
     assert rte_m(result.T_target_source, s.T_tgt_src) < 0.3
     assert np.allclose(invert(invert(result.T_target_source)), result.T_target_source)
+
+
+def test_features_command_dumps_every_head(tmp_path, held_out_pair):
+    from hd2reg_ros.cli import main
+    from hd2reg_ros.data.cloud_io import write_points
+
+    write_points(tmp_path / "s.bin", held_out_pair.src.astype(np.float64))
+    write_points(tmp_path / "t.bin", held_out_pair.tgt.astype(np.float64))
+    out = tmp_path / "f.npz"
+    assert main(["features", str(tmp_path / "s.bin"), str(tmp_path / "t.bin"), "--checkpoint",
+                 str(SHIPPED_CHECKPOINT), "--out", str(out)]) == 0
+    f = np.load(out)
+    for side in ("src", "tgt"):
+        n = len(f[f"{side}_points"])
+        assert f[f"{side}_f_low"].shape == f[f"{side}_f_high"].shape == (n, 32)
+        np.testing.assert_allclose(np.linalg.norm(f[f"{side}_f_high"], axis=1), 1.0, atol=1e-5)
+        for key in ("s_low", "s_high", "overlap"):
+            assert f[f"{side}_{key}"].shape == (n,) and np.all((f[f"{side}_{key}"] >= 0) & (f[f"{side}_{key}"] <= 1))
