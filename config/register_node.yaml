@@ -29,6 +29,7 @@ register_node:
       keypoints: 1000
       respread_saliency: false
       mutual: false
+      ransac: numpy
       ransac_distance: 0.6
       ransac_max_iterations: 50000
       ransac_confidence: 0.9999

@@ -1,11 +1,14 @@
 # Training recipe of the shipped light LiDAR model (hd2reg train --config config/train_lidar.yaml --out runs/lidar).
 # Resumable: rerun with --resume after an interruption. Uses CUDA when present (--device auto).
+# Stage 1 of the shipped model (stopped at step 1000, its best validation); stage 2 is
+# config/train_lidar_finetune.yaml, which starts from runs/lidar/best.pt.
 model:
   name: lidar
   first_voxel: 0.3
   conv_radius: 4.25
   first_feats_dim: 32
   gnn_feats_dim: 64
+  norm: instance
 loss:
   max_points: 512
   detector_policy: warmup
@@ -31,6 +34,6 @@ optim:
   weight_decay: 1.0e-6
   lr_decay: 0.97
   epoch_steps: 250
-  max_steps: 20000
+  max_steps: 1000
   checkpoint_every: 50
   seed: 0

@@ -199,9 +199,9 @@ def cmd_features(args: argparse.Namespace) -> int:
     from .registration.hd2reg_registrar import HD2RegRegistrar
 
     registrar = HD2RegRegistrar(Config().with_overrides({"hd2reg.checkpoint": args.checkpoint}))
-    src = registrar.prepare(read_points(args.src)[0]).points
-    tgt = registrar.prepare(read_points(args.tgt)[0]).points
-    out_src, out_tgt, _ = registrar.features(src, tgt)  # the same voxelise -> pyramid -> network as registration
+    source, target = registrar.prepare(read_points(args.src)[0]), registrar.prepare(read_points(args.tgt)[0])
+    src, tgt = source.points, target.points
+    out_src, out_tgt, _ = registrar.features(source, target)  # the same voxelise -> pyramid -> network as registration
     arrays = {"src_points": src.astype(np.float32), "tgt_points": tgt.astype(np.float32)}
     for key in out_src:
         arrays[f"src_{key}"], arrays[f"tgt_{key}"] = out_src[key].astype(np.float32), out_tgt[key].astype(np.float32)

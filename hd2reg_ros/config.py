@@ -86,7 +86,9 @@ class ModelConfig(_Section):
     gnn_feats_dim: int = Field(64, ge=8, description="overlap-attention width")
     dgcnn_k: int = Field(10, ge=1, description="kNN of the self (EdgeConv) layers")
     num_heads: int = Field(4, ge=1, description="heads of the cross-attention")
-    norm: Literal["instance", "batch"] = Field("instance", description="normalisation of the KPConv blocks")
+    norm: Literal["instance", "cloud_instance", "batch"] = Field(
+        "instance", description="normalisation of the KPConv blocks: 'instance' over the stacked pair (the "
+                                "reference), 'cloud_instance' per cloud (lets odometry encode each frame once)")
     kernel_seed: int = Field(0, ge=0, description="seed of the kernel point rotations")
     neighbor_limits: list[int] = Field(default_factory=list,
                                        description="per-layer neighbour caps (calibrated from data, stored "
@@ -95,7 +97,7 @@ class ModelConfig(_Section):
     @classmethod
     def lidar(cls, **overrides: Any) -> "ModelConfig":
         return cls(**{"name": "lidar", "first_voxel": 0.3, "conv_radius": 4.25, "first_feats_dim": 32,
-                      "gnn_feats_dim": 64, **overrides})
+                      "gnn_feats_dim": 64, "norm": "cloud_instance", **overrides})
 
     @classmethod
     def indoor(cls, **overrides: Any) -> "ModelConfig":
@@ -111,6 +113,8 @@ class HD2RegConfig(_Section):
     keypoints: int = Field(1000, ge=10, description="high-level keypoints sampled per cloud, p ~ O * S^H")
     respread_saliency: bool = Field(False, description="re-spread S^H per cloud as the released code does")
     mutual: bool = Field(False, description="mutual nearest F^H matches only")
+    ransac: Literal["numpy", "open3d"] = Field("numpy", description="coarse RANSAC: vectorised numpy (batched "
+                                                                  "hypotheses, inlier refit) or Open3D's")
     ransac_distance: float = Field(0.6, gt=0.0, description="coarse RANSAC inlier distance [m]")
     ransac_max_iterations: int = Field(50_000, ge=100, description="coarse RANSAC iteration cap")
     ransac_confidence: float = Field(0.9999, gt=0.0, lt=1.0, description="coarse RANSAC stop confidence")
@@ -271,6 +275,8 @@ class LossSection(_Section):
         "warmup", description="when the ranking loss switches on: after warm-up epochs (paper) or when the "
                               "validation recall exceeds a threshold (released code)")
     warmup_epochs: int = Field(2, ge=0, description="epochs before the detector loss (policy warmup)")
+    detach_detectors: bool = Field(False, description="the ranking loss trains the saliency rows of the output "
+                                                      "heads only, not the shared descriptor features")
     recall_threshold: float = Field(0.3, ge=0.0, le=1.0, description="validation recall trigger (policy recall)")
     reference_masking: bool = Field(False, description="circle-loss masked pairs enter the LSE as exp(0) (code)")
 
@@ -309,6 +315,8 @@ class OptimSection(_Section):
     checkpoint_every: int = Field(50, ge=1, description="steps between atomic checkpoints")
     seed: int = Field(0, ge=0, description="seed of sampling, augmentation and initialisation")
     threads: int = Field(0, ge=0, description="torch CPU threads (0 = torch default)")
+    init_from: str = Field("", description="start from this checkpoint's weights and neighbour limits (fresh "
+                                           "optimiser and step 0); empty = random initialisation")
 
 
 class TrainConfig(_Section):

@@ -108,3 +108,28 @@ def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = False) ->
     T[:3, :3] = scale * R
     T[:3, 3] = mu_t - scale * R @ mu_s
     return T, scale
+
+
+def batched_kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Unweighted Kabsch for B small correspondence sets at once (RANSAC hypotheses).
+
+    Args:
+        source: (B, n, 3) source points, n >= 3.
+        target: (B, n, 3) corresponding target points.
+
+    Returns:
+        (B, 4, 4) ``T_target_source``; degenerate (collinear) sets give whatever the SVD yields, and the caller
+        scores every hypothesis anyway.
+    """
+    cs, ct = source.mean(axis=1, keepdims=True), target.mean(axis=1, keepdims=True)
+    H = np.einsum("bni,bnj->bij", source - cs, target - ct)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))  # det(V U^T)
+    D = np.zeros((len(H), 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = np.where(d == 0, 1.0, d)
+    R = np.einsum("bji,bjk,blk->bil", Vt, D, U)  # V D U^T
+    T = np.tile(np.eye(4), (len(H), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = ct[:, 0] - np.einsum("bij,bj->bi", R, cs[:, 0])
+    return T

@@ -10,6 +10,8 @@ key for key (instance norm holds no state).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -58,7 +60,8 @@ class StackedInstanceNorm(nn.Module):
 
     Same as ``InstanceNorm1d(C, affine=False, track_running_stats=False, eps)`` on the [1, C, N] view (biased
     variance, identical in train and eval), computed directly so that N = 1 yields zeros instead of the
-    reference's error / squeeze bug. No parameters or buffers.
+    reference's error / squeeze bug. No parameters or buffers. The statistics mix the two clouds of a pair, so a
+    cloud's features depend on its partner.
     """
 
     def __init__(self, num_channels: int, eps: float = 1e-5) -> None:
@@ -69,25 +72,69 @@ class StackedInstanceNorm(nn.Module):
     def extra_repr(self) -> str:
         return f"{self.num_channels}, eps={self.eps:g}"
 
-    def forward(self, x: Tensor) -> Tensor:
-        """x: (N, C) -> (N, C)."""
+    def _normalise(self, x: Tensor) -> Tensor:
         if x.shape[0] == 0:
             return x
         var, mean = torch.var_mean(x, dim=0, correction=0, keepdim=True)
         return (x - mean) * torch.rsqrt(var + self.eps)
 
+    def forward(self, x: Tensor, lengths: Sequence[int] | None = None) -> Tensor:
+        """x: (N, C) -> (N, C); ``lengths`` (the clouds' point counts) is ignored."""
+        return self._normalise(x)
+
+
+class CloudInstanceNorm(StackedInstanceNorm):
+    """Instance normalisation per cloud: each cloud of the stack is normalised with its own statistics.
+
+    A cloud's encoder features then depend on that cloud alone, so odometry can encode each frame once and reuse
+    it for both pairs it belongs to (the pair-dependent part starts at the overlap attention).
+    """
+
+    def forward(self, x: Tensor, lengths: Sequence[int] | None = None) -> Tensor:
+        """x: (N, C) stacked clouds of ``lengths`` points (None: one cloud) -> (N, C)."""
+        if lengths is None or len(lengths) == 1:
+            return self._normalise(x)
+        return torch.cat([self._normalise(part) for part in torch.split(x, [int(n) for n in lengths])], dim=0)
+
+
+class BatchNorm(nn.BatchNorm1d):
+    """``BatchNorm1d(C, momentum=0.02)`` (running statistics in eval) with the norms' ``(x, lengths)`` call."""
+
+    def __init__(self, num_channels: int) -> None:
+        super().__init__(num_channels, momentum=BATCH_NORM_MOMENTUM)
+
+    def forward(self, x: Tensor, lengths: Sequence[int] | None = None) -> Tensor:
+        return super().forward(x)
+
+
+NORM_KINDS = ("instance", "cloud_instance", "batch")
+
 
 def norm(num_channels: int, kind: str = "instance") -> nn.Module:
-    """Normalisation of (N, C) stacked features.
+    """Normalisation of (N, C) stacked features, called as ``norm(x, lengths)``.
 
-    ``'instance'``: :class:`StackedInstanceNorm` (the reference's actual behaviour); ``'batch'``: true
-    ``BatchNorm1d(C, momentum=0.02)`` (running statistics in eval).
+    ``'instance'``: :class:`StackedInstanceNorm` (the reference's actual behaviour); ``'cloud_instance'``:
+    :class:`CloudInstanceNorm` (per cloud, lets odometry reuse a frame's encoder features); ``'batch'``: true
+    batch norm (running statistics in eval; per point in eval, so also reusable).
     """
     if kind == "instance":
         return StackedInstanceNorm(num_channels)
+    if kind == "cloud_instance":
+        return CloudInstanceNorm(num_channels)
     if kind == "batch":
-        return nn.BatchNorm1d(num_channels, momentum=BATCH_NORM_MOMENTUM)
-    raise ValueError(f"norm kind must be 'instance' or 'batch', got {kind!r}")
+        return BatchNorm(num_channels)
+    raise ValueError(f"norm kind must be one of {NORM_KINDS}, got {kind!r}")
+
+
+def _lengths(pyramid: Pyramid | None, layer: int) -> tuple[int, ...] | None:
+    return None if pyramid is None else tuple(pyramid.lengths[layer])
+
+
+class PassThrough(nn.Module):
+    """Identity with the blocks' ``(x, pyramid, layer)`` call (no parameters, so state-dict keys are unchanged)."""
+
+    def forward(self, x: Tensor, pyramid: Pyramid | None = None, layer: int = 0) -> Tensor:
+        return x
 
 
 class UnaryBlock(nn.Module):
@@ -101,8 +148,8 @@ class UnaryBlock(nn.Module):
         self.leaky_relu = nn.LeakyReLU(LEAKY_SLOPE) if activation else nn.Identity()
 
     def forward(self, x: Tensor, pyramid: Pyramid | None = None, layer: int = 0) -> Tensor:
-        """x: (N, in) -> (N, out)."""
-        return self.leaky_relu(self.batch_norm(self.mlp(x)))
+        """x: (N, in) features of ``layer`` -> (N, out); the pyramid gives the per-cloud split to the norm."""
+        return self.leaky_relu(self.batch_norm(self.mlp(x), _lengths(pyramid, layer)))
 
 
 class LastUnaryBlock(nn.Module):
@@ -135,7 +182,8 @@ class SimpleBlock(nn.Module):
     def forward(self, x: Tensor, pyramid: Pyramid, layer: int) -> Tensor:
         """x: (N_layer, in) -> (N_layer, out/2)."""
         pts = pyramid.points[layer]
-        return self.leaky_relu(self.batch_norm(self.KPConv(pts, pts, pyramid.neighbors[layer], x, pyramid.cache)))
+        return self.leaky_relu(self.batch_norm(self.KPConv(pts, pts, pyramid.neighbors[layer], x, pyramid.cache),
+                                               _lengths(pyramid, layer)))
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -152,23 +200,25 @@ class ResnetBottleneckBlock(nn.Module):
         super().__init__()
         self.in_dim, self.out_dim, self.strided = int(in_dim), int(out_dim), bool(strided)
         mid = self.out_dim // 4
-        self.unary1 = nn.Identity() if self.in_dim == mid else UnaryBlock(self.in_dim, mid, norm_kind)
+        self.unary1 = PassThrough() if self.in_dim == mid else UnaryBlock(self.in_dim, mid, norm_kind)
         self.KPConv = KPConv(mid, mid, kernel_points, sigma)
         self.batch_norm_conv = norm(mid, norm_kind)
         self.unary2 = UnaryBlock(mid, self.out_dim, norm_kind, activation=False)
-        self.unary_shortcut = (nn.Identity() if self.in_dim == self.out_dim
+        self.unary_shortcut = (PassThrough() if self.in_dim == self.out_dim
                                else UnaryBlock(self.in_dim, self.out_dim, norm_kind, activation=False))
         self.leaky_relu = nn.LeakyReLU(LEAKY_SLOPE)
 
     def forward(self, x: Tensor, pyramid: Pyramid, layer: int) -> Tensor:
         """x: (N_layer, in) -> (N_layer, out), or (N_{layer+1}, out) when strided."""
+        out_layer = layer + 1 if self.strided else layer
         if self.strided:
             q_pts, s_pts, inds = pyramid.points[layer + 1], pyramid.points[layer], pyramid.pools[layer]
         else:
             q_pts = s_pts = pyramid.points[layer]
             inds = pyramid.neighbors[layer]
-        main = self.unary1(x)
-        main = self.leaky_relu(self.batch_norm_conv(self.KPConv(q_pts, s_pts, inds, main, pyramid.cache)))
-        main = self.unary2(main)
+        main = self.unary1(x, pyramid, layer)
+        main = self.leaky_relu(self.batch_norm_conv(self.KPConv(q_pts, s_pts, inds, main, pyramid.cache),
+                                                    _lengths(pyramid, out_layer)))
+        main = self.unary2(main, pyramid, out_layer)
         shortcut = max_pool(x, inds) if self.strided else x
-        return self.leaky_relu(main + self.unary_shortcut(shortcut))
+        return self.leaky_relu(main + self.unary_shortcut(shortcut, pyramid, out_layer))

@@ -10,6 +10,8 @@ NaN/Inf outputs are replaced by 0, as the reference does.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -68,34 +70,75 @@ class HD2RegNet(nn.Module):
         self.decoder0 = LastUnaryBlock(d2, d + 2)  # layer 1 -> 0, finest skip removed (HD2Reg)
         self.low_branch = UnaryBlock(2 * f + f, d + 1, config.norm)  # [up(block 4), block 1] -> F^L, S^L
 
-    def forward(self, pyramid: Pyramid, features: Tensor | None = None) -> dict[str, Tensor]:
-        """pyramid: stacked src+tgt; features: (N0, 1) input features (ones when None)."""
+    @property
+    def encoder_is_per_cloud(self) -> bool:
+        """True when a cloud's encoder features do not depend on its partner (not the stacked instance norm),
+        so :meth:`encode` may run on a single-cloud pyramid and :func:`stack_encodings` joins two of them."""
+        return self.config.norm != "instance" and not (self.training and self.config.norm == "batch")
+
+    def encode(self, pyramid: Pyramid, features: Tensor | None = None) -> Encoding:
+        """The KPConv encoder on a pyramid of one or more stacked clouds; features (N0, 1), ones when None."""
         x = features if features is not None else pyramid.points[0].new_ones((pyramid.num_points(0), 1))
         skips = []
         for i, (block, layer) in enumerate(zip(self.encoder, self._layers)):
             x = block(x, pyramid, layer)
             if i in SKIP_BLOCKS:
                 skips.append(x)
-        x0, x1, x2 = skips
+        return Encoding(skip0=skips[0], skip1=skips[1], skip2=skips[2], coarse=x)
 
+    def decode(self, pyramid: Pyramid, encoding: Encoding, detach_detectors: bool = False) -> dict[str, Tensor]:
+        """Overlap attention and both decoders on the pair pyramid [src; tgt] and its encoding.
+
+        ``detach_detectors``: S^L and S^H are computed from detached inputs (same values), so the ranking loss
+        trains the saliency rows of the output heads only and cannot pull the shared descriptor features.
+        """
         pts3 = pyramid.points[3]
         ns3 = pyramid.lengths[3][0]
+        x0, x1, x2, x = encoding.skip0, encoding.skip1, encoding.skip2, encoding.coarse
         x = self.attention(pts3[:ns3], pts3[ns3:], x[:ns3], x[ns3:])  # (N3, g + 2)
 
-        x = self.decoder2(torch.cat([nearest_upsample(x, pyramid.upsamples[2]), x2], dim=1))
-        x = self.decoder1(torch.cat([nearest_upsample(x, pyramid.upsamples[1]), x1], dim=1))
-        high = self.decoder0(nearest_upsample(x, pyramid.upsamples[0]))
-        low = self.low_branch(torch.cat([nearest_upsample(x1, pyramid.upsamples[0]), x0], dim=1))
+        x = self.decoder2(torch.cat([nearest_upsample(x, pyramid.upsamples[2]), x2], dim=1), pyramid, 2)
+        x = self.decoder1(torch.cat([nearest_upsample(x, pyramid.upsamples[1]), x1], dim=1), pyramid, 1)
+        high_in = nearest_upsample(x, pyramid.upsamples[0])
+        low_in = torch.cat([nearest_upsample(x1, pyramid.upsamples[0]), x0], dim=1)
+        high = self.decoder0(high_in)
+        low = self.low_branch(low_in, pyramid, 0)
 
         d = self.config.final_feats_dim
+        s_low_logit, s_high_logit = low[:, d], high[:, d + 1]
+        if detach_detectors:
+            s_high_logit = high_in.detach() @ self.decoder0.mlp.weight[d + 1]
+            s_low_logit = self.low_branch(low_in.detach(), pyramid, 0)[:, d]
         out = {
             "f_low": F.normalize(low[:, :d], p=2, dim=1),
-            "s_low": torch.sigmoid(low[:, d]),
+            "s_low": torch.sigmoid(s_low_logit),
             "f_high": F.normalize(high[:, :d], p=2, dim=1),
             "overlap": torch.sigmoid(high[:, d]),
-            "s_high": torch.sigmoid(high[:, d + 1]),
+            "s_high": torch.sigmoid(s_high_logit),
         }
         return {k: torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) for k, v in out.items()}
+
+    def forward(self, pyramid: Pyramid, features: Tensor | None = None,
+                detach_detectors: bool = False) -> dict[str, Tensor]:
+        """pyramid: stacked src+tgt; features: (N0, 1) input features (ones when None)."""
+        return self.decode(pyramid, self.encode(pyramid, features), detach_detectors)
+
+
+@dataclass
+class Encoding:
+    """Encoder outputs of stacked clouds: the three skip features (layers 0, 1, 2) and the coarse layer 3."""
+
+    skip0: Tensor
+    skip1: Tensor
+    skip2: Tensor
+    coarse: Tensor
+
+
+def stack_encodings(src: Encoding, tgt: Encoding) -> Encoding:
+    """[src; tgt] of two single-cloud encodings, matching :func:`~hd2reg_ros.model.pyramid.stack_pyramids`."""
+    return Encoding(*(torch.cat([a, b], dim=0) for a, b in
+                      ((src.skip0, tgt.skip0), (src.skip1, tgt.skip1), (src.skip2, tgt.skip2),
+                       (src.coarse, tgt.coarse))))
 
 
 def parameter_count(model: nn.Module) -> int:

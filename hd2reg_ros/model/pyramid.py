@@ -21,7 +21,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from hd2reg_ros.geometry.neighbors import radius_neighbors, stacked_radius_neighbors
+from hd2reg_ros.geometry.neighbors import radius_neighbors
 from hd2reg_ros.geometry.subsample import grid_subsample
 
 # ceil(4/3 * pi * (deform_radius + 1)^3) with deform_radius = 5.0 (3DMatch and KITTI configs): the reference's
@@ -40,7 +40,7 @@ class Pyramid:
             shadow = N_l. ``pools[-1]`` is an empty (0, 1) tensor.
         upsamples: per layer, (N_l, k_l) int64 indices of ``points[l+1]`` around each ``points[l]``
             (radius 2 r_l); shadow = N_{l+1}. ``upsamples[-1]`` is an empty (0, 1) tensor.
-        lengths: per layer, (n_src, n_tgt) point counts; n_src + n_tgt = N_l.
+        lengths: per layer, the per-cloud point counts: (n_src, n_tgt) for a pair, (n,) for one cloud.
     """
 
     points: list[Tensor]
@@ -117,13 +117,12 @@ def _empty_index() -> Tensor:
     return torch.zeros((0, 1), dtype=torch.int64)
 
 
-def build_pyramid(src: np.ndarray | Tensor, tgt: np.ndarray | Tensor, num_layers: int, first_voxel: float,
-                  conv_radius: float, neighbor_limits: Sequence[int], workers: int = -1) -> Pyramid:
-    """Points, conv neighbours, pools and upsamples of every layer for one pair.
+def build_cloud_pyramid(points: np.ndarray | Tensor, num_layers: int, first_voxel: float, conv_radius: float,
+                        neighbor_limits: Sequence[int], workers: int = -1) -> Pyramid:
+    """The pyramid of one cloud (``lengths[l] == (n_l,)``): what a frame contributes to any pair it is part of.
 
     Args:
-        src: (N, 3) source points, already voxelised at ``first_voxel`` (layer 0 is not subsampled again).
-        tgt: (M, 3) target points, same.
+        points: (N, 3) points, already voxelised at ``first_voxel`` (layer 0 is not subsampled again).
         num_layers: L (4 in both reference configs).
         first_voxel: dl_0 in metres (3DMatch 0.025, KITTI 0.30).
         conv_radius: r_l / dl_l (3DMatch 2.5, KITTI 4.25).
@@ -133,25 +132,79 @@ def build_pyramid(src: np.ndarray | Tensor, tgt: np.ndarray | Tensor, num_layers
     Returns:
         The :class:`Pyramid` (CPU tensors; use ``.to(device)``).
     """
+    if num_layers < 1:
+        raise ValueError(f"num_layers must be >= 1, got {num_layers}")
     if len(neighbor_limits) < num_layers:
         raise ValueError(f"need {num_layers} neighbour limits, got {len(neighbor_limits)}")
-    layer_points, lengths = pyramid_points(src, tgt, num_layers, first_voxel)
+    cloud = _as_cloud("points", points)
+    layer_points = [cloud]
+    for layer in range(1, num_layers):
+        layer_points.append(grid_subsample(layer_points[-1], layer_voxel(layer, first_voxel)))
     neighbors, pools, upsamples = [], [], []
     for layer in range(num_layers):
-        pts, lens, limit = layer_points[layer], lengths[layer], int(neighbor_limits[layer])
+        pts, limit = layer_points[layer], int(neighbor_limits[layer])
         radius = layer_radius(layer, first_voxel, conv_radius)
-        neighbors.append(torch.from_numpy(stacked_radius_neighbors(pts, pts, lens, lens, radius, limit, workers)))
+        neighbors.append(torch.from_numpy(radius_neighbors(pts, pts, radius, limit, workers)))
         if layer + 1 < num_layers:
-            nxt, nxt_lens = layer_points[layer + 1], lengths[layer + 1]
-            pools.append(torch.from_numpy(
-                stacked_radius_neighbors(nxt, pts, nxt_lens, lens, radius, limit, workers)))
-            upsamples.append(torch.from_numpy(
-                stacked_radius_neighbors(pts, nxt, lens, nxt_lens, 2.0 * radius, limit, workers)))
+            nxt = layer_points[layer + 1]
+            pools.append(torch.from_numpy(radius_neighbors(nxt, pts, radius, limit, workers)))
+            upsamples.append(torch.from_numpy(radius_neighbors(pts, nxt, 2.0 * radius, limit, workers)))
         else:
             pools.append(_empty_index())
             upsamples.append(_empty_index())
     return Pyramid(points=[torch.from_numpy(p.astype(np.float32)) for p in layer_points],
-                   neighbors=neighbors, pools=pools, upsamples=upsamples, lengths=lengths)
+                   neighbors=neighbors, pools=pools, upsamples=upsamples,
+                   lengths=[(len(p),) for p in layer_points])
+
+
+def _stack_indices(a: Tensor, b: Tensor, a_supports: int, b_supports: int) -> Tensor:
+    """Index matrices of two clouds into their own supports -> one matrix into the stacked supports [a; b].
+
+    Cloud a keeps its indices, cloud b's are offset by ``a_supports``; both clouds' shadow indices become the
+    stacked shadow ``a_supports + b_supports``. Both matrices have the layer's limit as width.
+    """
+    shadow = a_supports + b_supports
+    a = torch.where(a >= a_supports, torch.full_like(a, shadow), a)
+    b = torch.where(b >= b_supports, torch.full_like(b, shadow), b + a_supports)
+    return torch.cat([a, b], dim=0)
+
+
+def stack_pyramids(src: Pyramid, tgt: Pyramid) -> Pyramid:
+    """The pair pyramid [src; tgt] of two single-cloud pyramids (identical to building it for the pair).
+
+    This is what lets a frame's pyramid, and with a per-cloud normalisation its encoder features, be computed once
+    and reused by the two pairs the frame belongs to in odometry.
+    """
+    if src.num_layers != tgt.num_layers or any(len(p.lengths[0]) != 1 for p in (src, tgt)):
+        raise ValueError("stack_pyramids needs two single-cloud pyramids with the same number of layers")
+    n_s = [src.num_points(l) for l in range(src.num_layers)]
+    n_t = [tgt.num_points(l) for l in range(tgt.num_layers)]
+    last = src.num_layers - 1
+    return Pyramid(
+        points=[torch.cat([a, b], dim=0) for a, b in zip(src.points, tgt.points)],
+        neighbors=[_stack_indices(a, b, n_s[l], n_t[l]) for l, (a, b) in enumerate(zip(src.neighbors, tgt.neighbors))],
+        pools=[_stack_indices(a, b, n_s[l], n_t[l]) if l < last else _empty_index()
+               for l, (a, b) in enumerate(zip(src.pools, tgt.pools))],
+        upsamples=[_stack_indices(a, b, n_s[l + 1], n_t[l + 1]) if l < last else _empty_index()
+                   for l, (a, b) in enumerate(zip(src.upsamples, tgt.upsamples))],
+        lengths=[(a, b) for a, b in zip(n_s, n_t)])
+
+
+def build_pyramid(src: np.ndarray | Tensor, tgt: np.ndarray | Tensor, num_layers: int, first_voxel: float,
+                  conv_radius: float, neighbor_limits: Sequence[int], workers: int = -1) -> Pyramid:
+    """Points, conv neighbours, pools and upsamples of every layer for one pair (``lengths[l] == (n_src, n_tgt)``).
+
+    Args:
+        src: (N, 3) source points, already voxelised at ``first_voxel``.
+        tgt: (M, 3) target points, same.
+        num_layers, first_voxel, conv_radius, neighbor_limits, workers: as in :func:`build_cloud_pyramid`.
+
+    Returns:
+        The :class:`Pyramid` (CPU tensors; use ``.to(device)``).
+    """
+    return stack_pyramids(
+        build_cloud_pyramid(src, num_layers, first_voxel, conv_radius, neighbor_limits, workers),
+        build_cloud_pyramid(tgt, num_layers, first_voxel, conv_radius, neighbor_limits, workers))
 
 
 def neighbor_counts(points: np.ndarray, lengths: Sequence[int], radius: float, limit: int | None = None,

@@ -1,8 +1,10 @@
 """Global matching on high-level keypoints: descriptor nearest neighbours, then correspondence RANSAC.
 
 Keypoints are sampled with probability proportional to a score (O * S^H at inference), matched by F^H nearest
-neighbour (optionally mutual), and a rigid transform is found with Open3D's correspondence RANSAC, seeded per call
-so the result depends on the inputs only.
+neighbour (optionally mutual), and a rigid transform is found by correspondence RANSAC, seeded per call so the
+result depends on the inputs only. Two interchangeable RANSACs: Open3D's (C++, one hypothesis at a time, with its
+edge-length and distance checkers) and :func:`numpy_ransac`, which scores batches of hypotheses with one array
+operation each; ``scripts/bench_ransac.py`` measures both on the same matches.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
+
+from ..geometry.alignment import DegenerateConfigurationError, batched_kabsch, kabsch
 
 _reg = o3d.pipelines.registration
 
@@ -68,3 +72,82 @@ def ransac_on_correspondences(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: n
     warped = src_pts[pairs[:, 0]] @ T[:3, :3].T + T[:3, 3]
     ok = np.linalg.norm(warped - tgt_pts[pairs[:, 1]], axis=1) < distance
     return GlobalMatch(T, float(ok.mean()) if len(ok) else 0.0, pairs[ok], len(pairs))
+
+
+def _required_iterations(inlier_ratio: float, sample: int, confidence: float) -> float:
+    """RANSAC's standard bound: iterations for ``confidence`` of drawing one all-inlier sample."""
+    good = inlier_ratio ** sample
+    if good <= 0.0:
+        return float("inf")
+    if good >= 1.0:
+        return 0.0
+    return float(np.log(1.0 - confidence) / np.log(1.0 - good))
+
+
+def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, distance: float,
+                 ransac_n: int = 3, max_iterations: int = 50_000, confidence: float = 0.999, seed: int = 0,
+                 batch: int = 512, edge_ratio: float = 0.9) -> GlobalMatch:
+    """Vectorised correspondence RANSAC: ``batch`` minimal samples per round, each checked for consistent edge
+    lengths (ratio >= ``edge_ratio``, as Open3D's checker), fitted by batched Kabsch and scored by its inlier count
+    over all correspondences; adaptive stop at ``confidence``; the best hypothesis is refitted on its inliers.
+
+    Args/returns as :func:`ransac_on_correspondences`; deterministic for a seed.
+    """
+    k = len(pairs)
+    if k < ransac_n:
+        return GlobalMatch(np.eye(4), 0.0, np.zeros((0, 2), dtype=np.int64), k)
+    rng = np.random.default_rng(seed)
+    P = np.ascontiguousarray(src_pts[pairs[:, 0]], dtype=np.float64)
+    Q = np.ascontiguousarray(tgt_pts[pairs[:, 1]], dtype=np.float64)
+    d2 = distance * distance
+    best_count, best_T, done, needed = -1, np.eye(4), 0, float(max_iterations)
+    while done < min(needed, max_iterations):
+        b = int(min(batch, max_iterations - done))
+        idx = rng.integers(0, k, size=(b, ransac_n))
+        done += b
+        ps, qs = P[idx], Q[idx]  # (b, n, 3)
+        i, j = np.triu_indices(ransac_n, 1)
+        ls = np.linalg.norm(ps[:, i] - ps[:, j], axis=2)
+        lt = np.linalg.norm(qs[:, i] - qs[:, j], axis=2)
+        # Samples with a repeated correspondence fail here too (a zero edge is not >= 0.9 of a non-zero one,
+        # and an all-zero one is rejected by ls > 0).
+        ok = np.all((ls >= edge_ratio * lt) & (lt >= edge_ratio * ls) & (ls > 0), axis=1)
+        if not ok.any():
+            continue
+        T = batched_kabsch(ps[ok], qs[ok])
+        # Each sample's own points must land within the distance (Open3D's distance checker).
+        own = np.einsum("bij,bnj->bni", T[:, :3, :3], ps[ok]) + T[:, None, :3, 3] - qs[ok]
+        T = T[np.all(np.einsum("bni,bni->bn", own, own) < d2, axis=1)]
+        if not len(T):
+            continue
+        res = np.einsum("bij,kj->bki", T[:, :3, :3], P) + T[:, None, :3, 3] - Q[None]
+        counts = np.count_nonzero(np.einsum("bki,bki->bk", res, res) < d2, axis=1)
+        top = int(np.argmax(counts))
+        if counts[top] > best_count:
+            best_count, best_T = int(counts[top]), T[top]
+            needed = _required_iterations(best_count / k, ransac_n, confidence)
+    inliers = _inliers(best_T, P, Q, d2)
+    if inliers.sum() >= ransac_n:
+        try:
+            refined = kabsch(P[inliers], Q[inliers])
+            if _inliers(refined, P, Q, d2).sum() >= inliers.sum():
+                best_T = refined
+                inliers = _inliers(best_T, P, Q, d2)
+        except DegenerateConfigurationError:
+            pass
+    return GlobalMatch(best_T, float(inliers.mean()), pairs[inliers], k)
+
+
+def _inliers(T: np.ndarray, P: np.ndarray, Q: np.ndarray, d2: float) -> np.ndarray:
+    r = P @ T[:3, :3].T + T[:3, 3] - Q
+    return np.einsum("ki,ki->k", r, r) < d2
+
+
+def global_ransac(method: str, src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, distance: float,
+                  **kwargs) -> GlobalMatch:
+    """``method`` 'open3d' -> :func:`ransac_on_correspondences`, 'numpy' -> :func:`numpy_ransac`."""
+    if method == "open3d":
+        return ransac_on_correspondences(src_pts, tgt_pts, pairs, distance, **kwargs)
+    if method == "numpy":
+        return numpy_ransac(src_pts, tgt_pts, pairs, distance, **kwargs)
+    raise ValueError(f"RANSAC method must be 'open3d' or 'numpy', got {method!r}")

@@ -8,8 +8,9 @@ The stages after the network are exposed as ``register_features`` so they can be
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -18,7 +19,7 @@ from ..config import Config
 from ..geometry.se3 import transform_points
 from ..geometry.subsample import grid_subsample
 from .degeneracy import degeneracy_reason, point_to_plane_information
-from .global_match import descriptor_matches, ransac_on_correspondences, sample_by_score
+from .global_match import descriptor_matches, global_ransac, sample_by_score
 from .local_match import fine_alignment, local_cell_matches
 from .result import RegistrationResult
 
@@ -27,10 +28,15 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "hd2reg_l
 
 @dataclass
 class HD2RegFrame:
-    """A cloud prepared for registration: voxelised points (the network's layer 0)."""
+    """A cloud prepared for registration: voxelised points (the network's layer 0) and, when the model's encoder
+    is per cloud, its single-cloud pyramid and encoder features, so a frame is encoded once in odometry."""
 
     points: np.ndarray  # (N, 3) float64, sensor frame
     prepare_ms: float
+    pyramid: Any = None  # Pyramid of this cloud alone
+    encoding: Any = None  # Encoding of this cloud alone
+    timings_ms: dict = field(default_factory=dict)  # pyramid / encoder time spent in prepare
+    normals: np.ndarray | None = field(default=None, repr=False)  # filled on first use (degeneracy check)
 
 
 def respread(s: np.ndarray) -> np.ndarray:
@@ -69,30 +75,60 @@ class HD2RegRegistrar:
         self.model, self.model_config = model, model_config
 
     # -- preparation and network ----------------------------------------------------------------------------------
-    def prepare(self, xyz: np.ndarray) -> HD2RegFrame:
-        t0 = time.perf_counter()
-        points = grid_subsample(np.asarray(xyz, dtype=np.float64), self.model_config.first_voxel)
-        return HD2RegFrame(points, (time.perf_counter() - t0) * 1e3)
+    @property
+    def min_points(self) -> int:
+        """Voxelised points a cloud needs before registration is attempted."""
+        return max(self.config.hd2reg.min_coarse_inliers * 4, 50)
 
-    def features(self, src: np.ndarray, tgt: np.ndarray) -> tuple[dict, dict, dict]:
-        """Network outputs split per cloud (numpy) and timings: ({key: (N, ...)}, {key: (M, ...)}, timings)."""
+    def prepare(self, xyz: np.ndarray) -> HD2RegFrame:
+        """Voxelise; with a per-cloud encoder also build the cloud's pyramid and run the encoder once."""
         import torch
 
-        from ..model.pyramid import build_pyramid
+        from ..model.pyramid import build_cloud_pyramid
+
+        t0 = time.perf_counter()
+        points = grid_subsample(np.asarray(xyz, dtype=np.float64), self.model_config.first_voxel)
+        frame = HD2RegFrame(points, (time.perf_counter() - t0) * 1e3)
+        if self.model is not None and self.model.encoder_is_per_cloud and len(points) >= self.min_points:
+            mc = self.model_config
+            t1 = time.perf_counter()
+            frame.pyramid = build_cloud_pyramid(points, mc.num_layers, mc.first_voxel, mc.conv_radius,
+                                                mc.neighbor_limits).to(self.device)
+            t2 = time.perf_counter()
+            with torch.no_grad():
+                frame.encoding = self.model.encode(frame.pyramid)
+            frame.timings_ms = {"pyramid": (t2 - t1) * 1e3, "encoder": (time.perf_counter() - t2) * 1e3}
+        return frame
+
+    def features(self, source: HD2RegFrame, target: HD2RegFrame) -> tuple[dict, dict, dict]:
+        """Network outputs split per cloud (numpy) and timings: ({key: (N, ...)}, {key: (M, ...)}, timings).
+
+        Frames with their own encoding are stacked and only the pair part (attention, decoders) runs; otherwise
+        the pair pyramid is built and the whole network runs on it.
+        """
+        import torch
+
+        from ..model.hd2reg import stack_encodings
+        from ..model.pyramid import build_pyramid, stack_pyramids
 
         if self.model is None:
             raise ValueError("this registrar was built for matching only (no network)")
         mc = self.model_config
         t0 = time.perf_counter()
-        pyramid = build_pyramid(src, tgt, mc.num_layers, mc.first_voxel, mc.conv_radius, mc.neighbor_limits)
-        t1 = time.perf_counter()
         with torch.no_grad():
-            out = self.model(pyramid.to(self.device))
-        t2 = time.perf_counter()
-        ns = len(src)
+            if source.encoding is not None and target.encoding is not None:
+                pyramid = stack_pyramids(source.pyramid, target.pyramid)
+                out = self.model.decode(pyramid, stack_encodings(source.encoding, target.encoding))
+                timings = {"network": (time.perf_counter() - t0) * 1e3}
+            else:
+                pyramid = build_pyramid(source.points, target.points, mc.num_layers, mc.first_voxel,
+                                        mc.conv_radius, mc.neighbor_limits)
+                t1 = time.perf_counter()
+                out = self.model(pyramid.to(self.device))
+                timings = {"pyramid": (t1 - t0) * 1e3, "network": (time.perf_counter() - t1) * 1e3}
+        ns = len(source.points)
         arrays = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in out.items()}
-        return ({k: v[:ns] for k, v in arrays.items()}, {k: v[ns:] for k, v in arrays.items()},
-                {"pyramid": (t1 - t0) * 1e3, "network": (t2 - t1) * 1e3})
+        return {k: v[:ns] for k, v in arrays.items()}, {k: v[ns:] for k, v in arrays.items()}, timings
 
     def register(self, source_xyz: np.ndarray, target_xyz: np.ndarray,
                  initial_guess: np.ndarray | None = None) -> RegistrationResult:
@@ -102,24 +138,33 @@ class HD2RegRegistrar:
     def register_prepared(self, source: HD2RegFrame, target: HD2RegFrame,
                           initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """The prior is not used for matching (HD2Reg is global); the odometry only validates against it."""
+        # Each frame's own preparation (voxelise, pyramid, encoder) is reported in full, also when odometry did
+        # it one call earlier for the previous pair.
         timings = {"prepare": source.prepare_ms + target.prepare_ms}
-        minimum = max(self.config.hd2reg.min_coarse_inliers * 4, 50)
+        for key in ("pyramid", "encoder"):
+            spent = source.timings_ms.get(key, 0.0) + target.timings_ms.get(key, 0.0)
+            if spent:
+                timings[key] = spent
         for name, frame in (("source", source), ("target", target)):
-            if len(frame.points) < minimum:
+            if len(frame.points) < self.min_points:
                 return RegistrationResult.failure(f"too few {name} points after voxelisation "
-                                                  f"({len(frame.points)} < {minimum})", timings_ms=timings)
-        fs, ft, t_net = self.features(source.points, target.points)
-        timings.update(t_net)
-        result = self.register_features(source.points, target.points, fs, ft)
+                                                  f"({len(frame.points)} < {self.min_points})", timings_ms=timings)
+        fs, ft, t_net = self.features(source, target)
+        timings.update({k: timings.get(k, 0.0) + v for k, v in t_net.items()})
+        if target.normals is None:
+            target.normals = _normals(target.points, radius=3.0 * self.model_config.first_voxel)
+        result = self.register_features(source.points, target.points, fs, ft, target_normals=target.normals)
         result.timings_ms = {**timings, **result.timings_ms}
         return result
 
     # -- matching (no network) ------------------------------------------------------------------------------------
-    def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict) -> RegistrationResult:
+    def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict,
+                          target_normals: np.ndarray | None = None) -> RegistrationResult:
         """Global-to-local matching given per-point outputs.
 
         src (N, 3), tgt (M, 3) float64; fs/ft: dicts with f_low (·, C), f_high (·, C) unit descriptors and
-        s_low, s_high, overlap (·,) in [0, 1].
+        s_low, s_high, overlap (·,) in [0, 1]; target_normals (M, 3) for the degeneracy check (estimated when
+        None).
         """
         c = self.config.hd2reg
         rng = np.random.default_rng(self.config.registration.seed)
@@ -132,7 +177,7 @@ class HD2RegRegistrar:
         ks = sample_by_score(fs["overlap"] * sal_s, c.keypoints, rng)
         kt = sample_by_score(ft["overlap"] * sal_t, c.keypoints, rng)
         pairs = descriptor_matches(fs["f_high"][ks], ft["f_high"][kt], mutual=c.mutual)
-        coarse = ransac_on_correspondences(src[ks], tgt[kt], pairs, c.ransac_distance, ransac_n=3,
+        coarse = global_ransac(c.ransac, src[ks], tgt[kt], pairs, c.ransac_distance, ransac_n=3,
                                            max_iterations=c.ransac_max_iterations, confidence=c.ransac_confidence,
                                            seed=self.config.registration.seed)
         timings["global"] = (time.perf_counter() - t0) * 1e3
@@ -165,7 +210,9 @@ class HD2RegRegistrar:
         # arbitrary along its free directions, whatever the descriptors say.
         used = local.pairs if len(local.pairs) >= 6 else anchors
         warped = transform_points(T, src[used[:, 0]])
-        normals = _normals(tgt, radius=3.0 * self.model_config.first_voxel)[used[:, 1]]
+        if target_normals is None:
+            target_normals = _normals(tgt, radius=3.0 * self.model_config.first_voxel)
+        normals = target_normals[used[:, 1]]
         info = point_to_plane_information(warped, normals)
         residual = np.linalg.norm(warped - tgt[used[:, 1]], axis=1)
         kwargs = dict(fitness=coarse.fitness, inlier_rmse=float(np.sqrt(np.mean(residual ** 2))), information=info,

@@ -134,11 +134,23 @@ class Trainer:
     def _build(self, resume: bool) -> None:
         ckpt_path = self.out / "last.pt"
         state = load_checkpoint(ckpt_path) if resume and ckpt_path.exists() else None
+        init = None
         if state is not None:
             self.model_config = ModelConfig.model_validate(state["model_config"])
+        elif self.config.optim.init_from:
+            init = load_checkpoint(self.config.optim.init_from)
+            # The recipe's architecture, the initial model's calibrated limits (the weights do not depend on them).
+            limits = self.model_config.neighbor_limits or init["model_config"]["neighbor_limits"]
+            self.model_config = self.model_config.model_copy(update={"neighbor_limits": list(limits)})
         else:
             self.model_config = self._calibrate()
         self.model = HD2RegNet(self.model_config).to(self.device)
+        if init is not None:
+            try:
+                self.model.load_state_dict(init["state_dict"])
+            except RuntimeError as exc:
+                raise ValueError(f"optim.init_from {self.config.optim.init_from} does not fit the recipe's "
+                                 f"model: {exc}") from None
         self.loss = HD2RegLoss(self.loss_config)
         o = self.config.optim
         self.optimizer = torch.optim.SGD(self.model.parameters(), lr=o.lr, momentum=o.momentum,
@@ -187,7 +199,7 @@ class Trainer:
     def train_step(self, batch, detector_weight: float) -> dict[str, float] | None:
         """One SGD step; returns the loss terms, or None when the step was skipped (non-finite gradient)."""
         batch = batch.to(self.device)
-        out = self.model(batch.pyramid)
+        out = self.model(batch.pyramid, detach_detectors=self.config.loss.detach_detectors)
         terms = self.loss(batch.src, batch.tgt, batch.T_tgt_src, out, detector_weight=detector_weight,
                           generator=self.generator, correspondences=batch.correspondences)
         self.optimizer.zero_grad(set_to_none=True)

@@ -6,8 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hd2reg_ros.model.blocks import (LastUnaryBlock, ResnetBottleneckBlock, SimpleBlock, StackedInstanceNorm,
-                                     UnaryBlock, max_pool, nearest_upsample, norm)
+from hd2reg_ros.model.blocks import (LastUnaryBlock, PassThrough, ResnetBottleneckBlock, SimpleBlock,
+                                     StackedInstanceNorm, UnaryBlock, max_pool, nearest_upsample, norm)
 from hd2reg_ros.model.kernel_points import scaled_kernel_points
 from hd2reg_ros.model.pyramid import build_pyramid
 
@@ -80,11 +80,11 @@ def test_simple_and_resnet_shapes(pyramid):
 
 def test_identity_vs_unary_shortcut_and_unary1():
     a = ResnetBottleneckBlock(128, 128, KP, 0.1)
-    assert isinstance(a.unary_shortcut, nn.Identity) and isinstance(a.unary1, UnaryBlock)
+    assert isinstance(a.unary_shortcut, PassThrough) and isinstance(a.unary1, UnaryBlock)
     b = ResnetBottleneckBlock(64, 128, KP, 0.1)
     assert isinstance(b.unary_shortcut, UnaryBlock) and isinstance(b.unary_shortcut.leaky_relu, nn.Identity)
     c = ResnetBottleneckBlock(32, 128, KP, 0.1)  # in == out / 4: no first unary
-    assert isinstance(c.unary1, nn.Identity)
+    assert isinstance(c.unary1, PassThrough)
     assert isinstance(b.unary2.leaky_relu, nn.Identity)
 
 

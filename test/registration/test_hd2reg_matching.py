@@ -114,3 +114,25 @@ def test_too_few_points_is_a_failure_with_reason():
     pts = np.random.default_rng(5).uniform(-1, 1, size=(30, 3))
     result = reg.register_prepared(reg.prepare(pts), reg.prepare(pts))
     assert not result.success and "too few" in result.reason
+
+
+def test_prepared_frames_carry_their_encoding_and_match_the_pair_path(pair):
+    """Odometry path: each frame is encoded in prepare(); its pair outputs equal the whole-pair forward's."""
+    import torch
+
+    from hd2reg_ros.model.hd2reg import HD2RegNet
+
+    src, tgt, _ = pair
+    torch.manual_seed(0)
+    model = HD2RegNet(ModelConfig.lidar(first_feats_dim=16, gnn_feats_dim=32, neighbor_limits=[30] * 4)).eval()
+    reg = HD2RegRegistrar(Config(), model=model)
+    a, b = reg.prepare(src), reg.prepare(tgt)
+    assert a.encoding is not None and {"pyramid", "encoder"} <= set(a.timings_ms)
+    reused_s, reused_t, timings = reg.features(a, b)
+    assert "pyramid" not in timings  # nothing but the pair part ran
+    for frame in (a, b):
+        frame.pyramid = frame.encoding = None
+    full_s, full_t, _ = reg.features(a, b)
+    for key in full_s:
+        np.testing.assert_allclose(reused_s[key], full_s[key], atol=1e-5)
+        np.testing.assert_allclose(reused_t[key], full_t[key], atol=1e-5)
