@@ -38,8 +38,10 @@ class Pyramid:
         neighbors: per layer, (N_l, k_l) int64 conv neighbours into ``points[l]``; shadow = N_l.
         pools: per layer, (N_{l+1}, k_l) int64 indices of ``points[l]`` around each ``points[l+1]`` (radius r_l);
             shadow = N_l. ``pools[-1]`` is an empty (0, 1) tensor.
-        upsamples: per layer, (N_l, k_l) int64 indices of ``points[l+1]`` around each ``points[l]``
-            (radius 2 r_l); shadow = N_{l+1}. ``upsamples[-1]`` is an empty (0, 1) tensor.
+        upsamples: per layer, (N_l, 1) int64 index of the nearest ``points[l+1]`` within 2 r_l of each
+            ``points[l]``; shadow = N_{l+1}. ``upsamples[-1]`` is an empty (0, 1) tensor. The reference stores
+            k_l columns but its nearest upsampling reads only the first, so only that one is searched (a k = 1
+            query costs a fraction of a k_l one).
         lengths: per layer, the per-cloud point counts: (n_src, n_tgt) for a pair, (n,) for one cloud.
     """
 
@@ -148,7 +150,7 @@ def build_cloud_pyramid(points: np.ndarray | Tensor, num_layers: int, first_voxe
         if layer + 1 < num_layers:
             nxt = layer_points[layer + 1]
             pools.append(torch.from_numpy(radius_neighbors(nxt, pts, radius, limit, workers)))
-            upsamples.append(torch.from_numpy(radius_neighbors(pts, nxt, 2.0 * radius, limit, workers)))
+            upsamples.append(torch.from_numpy(radius_neighbors(pts, nxt, 2.0 * radius, 1, workers)))
         else:
             pools.append(_empty_index())
             upsamples.append(_empty_index())
@@ -161,7 +163,7 @@ def _stack_indices(a: Tensor, b: Tensor, a_supports: int, b_supports: int) -> Te
     """Index matrices of two clouds into their own supports -> one matrix into the stacked supports [a; b].
 
     Cloud a keeps its indices, cloud b's are offset by ``a_supports``; both clouds' shadow indices become the
-    stacked shadow ``a_supports + b_supports``. Both matrices have the layer's limit as width.
+    stacked shadow ``a_supports + b_supports``. Both matrices have the same width.
     """
     shadow = a_supports + b_supports
     a = torch.where(a >= a_supports, torch.full_like(a, shadow), a)

@@ -55,7 +55,8 @@ def check_against_brute_force(pyr: Pyramid, layer_points, first_voxel, conv_radi
         if l + 1 < len(layer_points):
             nxt, nlens = layer_points[l + 1], pyr.lengths[l + 1]
             assert_same_neighbors(pyr.pools[l], brute_stacked(nxt, nlens, pts, lens, r, limits[l]), nxt, pts)
-            assert_same_neighbors(pyr.upsamples[l], brute_stacked(pts, lens, nxt, nlens, 2 * r, limits[l]),
+            # Only the nearest coarse point is kept (nearest upsampling reads column 0 alone).
+            assert_same_neighbors(pyr.upsamples[l], brute_stacked(pts, lens, nxt, nlens, 2 * r, limits[l])[:, :1],
                                   pts, nxt)
         else:
             assert pyr.pools[l].shape == (0, 1) and pyr.upsamples[l].shape == (0, 1)
@@ -110,6 +111,20 @@ def test_real_kitti_frame_layer0(real_data: Path):
     check_against_brute_force(pyr, layer_points, 0.3, 4.25, [35, 35])
 
 
+def test_stacked_single_cloud_pyramids_equal_the_pair_pyramid(rng):
+    from hd2reg_ros.model.pyramid import build_cloud_pyramid, stack_pyramids
+
+    src, tgt = rng.uniform(0, 1.0, (300, 3)), rng.uniform(0.2, 1.2, (260, 3))
+    a, b = (build_cloud_pyramid(c, 3, 0.05, 2.5, [12, 9, 7]) for c in (src, tgt))
+    assert a.lengths == [(len(p),) for p in a.points]
+    pair = stack_pyramids(a, b)
+    layer_points, lengths = pyramid_points(src, tgt, 3, 0.05)
+    assert pair.lengths == lengths
+    check_against_brute_force(pair, layer_points, 0.05, 2.5, [12, 9, 7])
+    with pytest.raises(ValueError, match="single-cloud"):
+        stack_pyramids(pair, a)
+
+
 def test_clouds_never_mix(rng):
     src = rng.uniform(0, 1.0, (400, 3))
     tgt = src + 1e-3  # the same place in space: any cross-cloud search would find the other cloud first
@@ -151,8 +166,9 @@ def test_pool_and_upsample_radii(rng):
         valid = inds < len(s)
         d = torch.linalg.vector_norm(s[inds.clamp(max=len(s) - 1)] - q[:, None], dim=2)
         assert torch.all(d[valid] < radius + 1e-6)
-        # the searches reach (almost) their full radius: some valid neighbour lies beyond 90 % of it
-        assert d[valid].max() > 0.9 * radius
+        # the pool search reaches (almost) its full radius: some valid neighbour lies beyond 90 % of it (the
+        # upsampling keeps the nearest coarse point only)
+        assert d[valid].max() > (0.9 * radius if inds.shape[1] > 1 else 0.0)
         assert torch.all(d[:, 1:][valid[:, 1:]] >= d[:, :-1][valid[:, 1:]] - 1e-6)  # sorted
 
 

@@ -1,0 +1,142 @@
+"""Measure the HD2Reg registration settings that have a default to choose, on held-out synthetic data.
+
+1. ``--sweep``: KITTI-protocol pairs (~10 m apart) of the held-out benchmark sequences (seeds 990/991, the same ones
+   ``hd2reg benchmark`` uses) for each keypoint count x RANSAC implementation: RR, mean/median RRE and RTE, time
+   per pair and the time of the global stage alone.
+2. ``--odometry``: time per frame of consecutive-frame odometry with and without the per-frame encoder reuse
+   (``norm: cloud_instance`` lets a frame be encoded once; the stacked ``instance`` norm cannot), with the stage
+   breakdown. The reuse is a timing question, so the same weights run with both norms.
+
+    .venv/bin/python scripts/bench_registration.py --sweep --odometry [--checkpoint P] [--max-pairs 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def held_out_sequences(work: Path, frames: int) -> list[Path]:
+    from hd2reg_ros.data.synthetic.world import generate_sequence
+    from hd2reg_ros.eval.benchmark import HELD_OUT
+
+    out = []
+    for k, (seed, style, flat) in enumerate(HELD_OUT):
+        seq = work / "kitti" / "sequences" / f"{k:02d}"
+        if not (seq / "times.txt").exists() or len(list((seq / "velodyne").glob("*.bin"))) != frames:
+            generate_sequence(work / "kitti", frames=frames, seed=seed, sequence=f"{k:02d}", sensor="hdl64",
+                              style=style, flat_ground=flat)
+        out.append(seq)
+    return out
+
+
+def sweep(sequences: list[Path], checkpoint: str, keypoints: list[int], ransacs: list[str], max_pairs: int) -> list:
+    from hd2reg_ros.config import Config
+    from hd2reg_ros.data.kitti import KittiSequence
+    from hd2reg_ros.eval.registration_metrics import kitti_registration_summary, pair_errors
+    from hd2reg_ros.geometry.se3 import invert
+    from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
+    from hd2reg_ros.registration.preprocess import clean_cloud
+    from hd2reg_ros.train.pairs import kitti_pair_indices
+
+    base = HD2RegRegistrar(Config().with_overrides({"hd2reg.checkpoint": checkpoint}))
+    # Network outputs do not depend on the matching settings: compute them once per pair.
+    cases = []
+    for seq_dir in sequences:
+        seq = KittiSequence(seq_dir)
+        cam = seq.Tr @ seq.poses_lidar @ invert(seq.Tr)
+        for i, j in kitti_pair_indices(cam[:, :3, 3])[:max_pairs]:
+            src, tgt = (base.prepare(clean_cloud(seq.scan(k)[0], Config().preprocess).xyz) for k in (j, i))
+            t0 = time.perf_counter()
+            fs, ft, _ = base.features(src, tgt)
+            net_ms = (time.perf_counter() - t0) * 1e3
+            cases.append((src.points, tgt.points, fs, ft, invert(seq.poses_lidar[i]) @ seq.poses_lidar[j], net_ms))
+    rows = []
+    for ransac in ransacs:
+        for k in keypoints:
+            reg = HD2RegRegistrar(Config().with_overrides({"hd2reg.keypoints": k, "hd2reg.ransac": ransac}),
+                                  model_config=base.model_config)
+            rre, rte, ms, global_ms = [], [], [], []
+            for src, tgt, fs, ft, T_gt, net_ms in cases:
+                t0 = time.perf_counter()
+                r = reg.register_features(src, tgt, fs, ft)
+                ms.append(net_ms + (time.perf_counter() - t0) * 1e3)
+                global_ms.append(r.timings_ms.get("global", float("nan")))
+                e = pair_errors(r.T_target_source, T_gt)
+                rre.append(e[0] if r.success else np.inf)
+                rte.append(e[1] if r.success else np.inf)
+            s = kitti_registration_summary(np.array(rre), np.array(rte))
+            rows.append({"ransac": ransac, "keypoints": k, "pairs": len(cases), **s,
+                         "ms_per_pair": float(np.mean(ms)), "global_ms": float(np.mean(global_ms))})
+            print(json.dumps(rows[-1]))
+    return rows
+
+
+def odometry_timing(sequence: Path, checkpoint: str, frames: int) -> list:
+    from hd2reg_ros.config import Config
+    from hd2reg_ros.data.kitti import KittiSequence
+    from hd2reg_ros.config import ModelConfig
+    from hd2reg_ros.model.checkpoint import load_checkpoint
+    from hd2reg_ros.model.hd2reg import HD2RegNet
+    from hd2reg_ros.odometry import Odometry
+    from hd2reg_ros.registration.hd2reg_registrar import SHIPPED_CHECKPOINT, HD2RegRegistrar
+
+    seq = KittiSequence(sequence)
+    scans = [(int(seq.times_ns[i]), seq.scan(i)[0]) for i in range(frames)]
+    rows = []
+    for norm in ("instance", "cloud_instance"):
+        data = load_checkpoint(checkpoint or SHIPPED_CHECKPOINT)
+        mc = ModelConfig.model_validate(data["model_config"]).model_copy(update={"norm": norm})
+        model = HD2RegNet(mc)
+        model.load_state_dict(data["state_dict"])  # the norms hold no weights
+        model.eval()
+        odo = Odometry(HD2RegRegistrar(Config(), model=model, model_config=mc), Config())
+        ms, stages = [], {}
+        for stamp, xyz in scans:
+            step = odo.add(stamp, xyz)
+            ms.append(step.processing_ms)
+            if step.result is not None:
+                for k, v in step.result.timings_ms.items():
+                    stages.setdefault(k, []).append(v)
+        row = {"norm": norm, "encoder_reused": model.encoder_is_per_cloud, "frames": frames,
+               "ms_per_frame_median": float(np.median(ms[1:])), "ms_per_frame_mean": float(np.mean(ms[1:])),
+               "stages_ms_median": {k: round(float(np.median(v)), 1) for k, v in stages.items()}}
+        rows.append(row)
+        print(json.dumps(row))
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", default="", help="model (default: the shipped one)")
+    p.add_argument("--work", default=str(ROOT / "results" / "benchmark"), help="held-out sequences live here")
+    p.add_argument("--frames", type=int, default=100, help="frames of each held-out sequence")
+    p.add_argument("--sweep", action="store_true")
+    p.add_argument("--keypoints", type=int, nargs="*", default=[250, 500, 1000, 2000])
+    p.add_argument("--ransac", nargs="*", default=["numpy", "open3d"])
+    p.add_argument("--max-pairs", type=int, default=40, help="pairs per sequence")
+    p.add_argument("--odometry", action="store_true")
+    p.add_argument("--odometry-frames", type=int, default=20)
+    p.add_argument("--out", default="", help="write all rows as JSON here")
+    args = p.parse_args()
+    import torch
+
+    print(f"torch threads {torch.get_num_threads()}")
+    sequences = held_out_sequences(Path(args.work), args.frames)
+    out = {}
+    if args.sweep:
+        out["sweep"] = sweep(sequences, args.checkpoint, args.keypoints, args.ransac, args.max_pairs)
+    if args.odometry:
+        out["odometry"] = odometry_timing(sequences[0], args.checkpoint, args.odometry_frames)
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
