@@ -26,10 +26,10 @@ register_node:
     hd2reg:
       checkpoint: ''
       device: cpu
-      keypoints: 1000
+      keypoints: 2000
       respread_saliency: false
       mutual: false
-      ransac: numpy
+      ransac: open3d
       ransac_distance: 0.6
       ransac_max_iterations: 50000
       ransac_confidence: 0.9999

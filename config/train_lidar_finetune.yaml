@@ -30,10 +30,10 @@ data:
   val_pairs: 16
   num_workers: 1
 optim:
-  lr: 0.01
+  lr: 0.003
   momentum: 0.98
   weight_decay: 1.0e-6
-  lr_decay: 0.97
+  lr_decay: 0.9
   epoch_steps: 250
   max_steps: 20000
   checkpoint_every: 50

@@ -110,11 +110,11 @@ class HD2RegConfig(_Section):
 
     checkpoint: str = Field("", description="model checkpoint; empty = the model shipped in the package")
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="where the network runs")
-    keypoints: int = Field(1000, ge=10, description="high-level keypoints sampled per cloud, p ~ O * S^H")
+    keypoints: int = Field(2000, ge=10, description="high-level keypoints sampled per cloud, p ~ O * S^H")
     respread_saliency: bool = Field(False, description="re-spread S^H per cloud as the released code does")
     mutual: bool = Field(False, description="mutual nearest F^H matches only")
-    ransac: Literal["numpy", "open3d"] = Field("numpy", description="coarse RANSAC: vectorised numpy (batched "
-                                                                  "hypotheses, inlier refit) or Open3D's")
+    ransac: Literal["open3d", "numpy"] = Field("open3d", description="coarse RANSAC: Open3D's or the vectorised "
+                                                                    "numpy one (both refit on their inliers)")
     ransac_distance: float = Field(0.6, gt=0.0, description="coarse RANSAC inlier distance [m]")
     ransac_max_iterations: int = Field(50_000, ge=100, description="coarse RANSAC iteration cap")
     ransac_confidence: float = Field(0.9999, gt=0.0, lt=1.0, description="coarse RANSAC stop confidence")

@@ -57,7 +57,8 @@ class GlobalMatch:
 def ransac_on_correspondences(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, distance: float,
                               ransac_n: int = 3, max_iterations: int = 50_000, confidence: float = 0.999,
                               seed: int = 0) -> GlobalMatch:
-    """Correspondence RANSAC (Open3D) with edge-length and distance checks; points (K, 3) float64."""
+    """Correspondence RANSAC (Open3D) with edge-length and distance checks, then the inlier refit; points (K, 3)
+    float64."""
     if len(pairs) < ransac_n:
         return GlobalMatch(np.eye(4), 0.0, np.zeros((0, 2), dtype=np.int64), len(pairs))
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(src_pts, dtype=np.float64)))
@@ -68,10 +69,7 @@ def ransac_on_correspondences(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: n
         _reg.TransformationEstimationPointToPoint(False), ransac_n,
         [_reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), _reg.CorrespondenceCheckerBasedOnDistance(distance)],
         _reg.RANSACConvergenceCriteria(max_iterations, confidence))
-    T = np.asarray(result.transformation).copy()
-    warped = src_pts[pairs[:, 0]] @ T[:3, :3].T + T[:3, 3]
-    ok = np.linalg.norm(warped - tgt_pts[pairs[:, 1]], axis=1) < distance
-    return GlobalMatch(T, float(ok.mean()) if len(ok) else 0.0, pairs[ok], len(pairs))
+    return _refit(np.asarray(result.transformation).copy(), src_pts, tgt_pts, pairs, distance, ransac_n)
 
 
 def _required_iterations(inlier_ratio: float, sample: int, confidence: float) -> float:
@@ -89,7 +87,8 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
                  batch: int = 512, edge_ratio: float = 0.9) -> GlobalMatch:
     """Vectorised correspondence RANSAC: ``batch`` minimal samples per round, each checked for consistent edge
     lengths (ratio >= ``edge_ratio``, as Open3D's checker), fitted by batched Kabsch and scored by its inlier count
-    over all correspondences; adaptive stop at ``confidence``; the best hypothesis is refitted on its inliers.
+    over all correspondences; adaptive stop at ``confidence``; the best hypothesis is refitted on its inliers (as
+    the Open3D one is).
 
     Args/returns as :func:`ransac_on_correspondences`; deterministic for a seed.
     """
@@ -126,21 +125,32 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
         if counts[top] > best_count:
             best_count, best_T = int(counts[top]), T[top]
             needed = _required_iterations(best_count / k, ransac_n, confidence)
-    inliers = _inliers(best_T, P, Q, d2)
+    return _refit(best_T, src_pts, tgt_pts, pairs, distance, ransac_n)
+
+
+def _inliers(T: np.ndarray, P: np.ndarray, Q: np.ndarray, distance: float) -> np.ndarray:
+    r = P @ T[:3, :3].T + T[:3, 3] - Q
+    return np.einsum("ki,ki->k", r, r) < distance * distance
+
+
+def _refit(T: np.ndarray, src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, distance: float,
+           ransac_n: int) -> GlobalMatch:
+    """The best hypothesis refitted (Kabsch) on all its inliers, kept when it loses none of them.
+
+    A minimal sample fits 3 noisy points exactly; the refit averages the noise of every inlier, which makes the
+    coarse transform (and so the local cells it gates) markedly more accurate.
+    """
+    P, Q = src_pts[pairs[:, 0]], tgt_pts[pairs[:, 1]]
+    inliers = _inliers(T, P, Q, distance)
     if inliers.sum() >= ransac_n:
         try:
             refined = kabsch(P[inliers], Q[inliers])
-            if _inliers(refined, P, Q, d2).sum() >= inliers.sum():
-                best_T = refined
-                inliers = _inliers(best_T, P, Q, d2)
+            if _inliers(refined, P, Q, distance).sum() >= inliers.sum():
+                T = refined
+                inliers = _inliers(T, P, Q, distance)
         except DegenerateConfigurationError:
             pass
-    return GlobalMatch(best_T, float(inliers.mean()), pairs[inliers], k)
-
-
-def _inliers(T: np.ndarray, P: np.ndarray, Q: np.ndarray, d2: float) -> np.ndarray:
-    r = P @ T[:3, :3].T + T[:3, 3] - Q
-    return np.einsum("ki,ki->k", r, r) < d2
+    return GlobalMatch(T, float(inliers.mean()) if len(inliers) else 0.0, pairs[inliers], len(pairs))
 
 
 def global_ransac(method: str, src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, distance: float,
