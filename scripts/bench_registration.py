@@ -140,8 +140,9 @@ def markdown(out: dict, command: str) -> str:
             stages = ", ".join(f"{k} {v}" for k, v in r["stages_ms_median"].items())
             lines.append(f"| {r['norm']} | {r['encoder_reused']} | {r['frames']} | "
                          f"{r['ms_per_frame_median']:.0f} | {stages} |")
-        lines += ["", "Stage times are per registered pair; with reuse, pyramid and encoder are the current "
-                  "frame's own (the previous frame's were computed one call earlier).", ""]
+        lines += ["", "ms/frame is the wall time of `Odometry.add` per frame. The stage times of a pair count the "
+                  "preparation (voxelise, pyramid, encoder) of both of its frames, although with reuse the previous "
+                  "frame's was done one call earlier; 'network' is what ran for the pair itself.", ""]
     return "\n".join(lines)
 
 
