@@ -50,3 +50,28 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, restore_threads):
     lines = (tmp_path / "straight" / "train_log.jsonl").read_text().splitlines()
     assert sum("validation" in json.loads(line) for line in lines) == 2
     assert (tmp_path / "straight" / "best.pt").exists()
+
+
+def test_init_from_starts_at_step_zero_from_the_given_weights(tmp_path, restore_threads):
+    """Stage-2 fine-tuning: the weights and limits of another run, a fresh optimiser, a different norm."""
+    Trainer(tiny_config(), tmp_path / "stage1", device="cpu", progress=False).run(max_steps=2)
+    stage1 = load_checkpoint(tmp_path / "stage1" / "last.pt")
+    config = tiny_config().model_copy(deep=True)
+    config.model = config.model.model_copy(update={"norm": "cloud_instance"})
+    config.optim = config.optim.model_copy(update={"init_from": str(tmp_path / "stage1" / "last.pt"),
+                                                   "max_steps": 1})
+    config.loss = config.loss.model_copy(update={"detach_detectors": True, "warmup_epochs": 0})
+    trainer = Trainer(config, tmp_path / "stage2", device="cpu", progress=False)
+    trainer._build(resume=False)
+    assert trainer.step == 0 and trainer.model_config.norm == "cloud_instance"
+    assert trainer.model_config.neighbor_limits == stage1["model_config"]["neighbor_limits"]
+    for key, value in trainer.model.state_dict().items():
+        assert torch.equal(value, stage1["state_dict"][key]), key
+    trainer.run()
+    assert load_checkpoint(tmp_path / "stage2" / "last.pt")["step"] == 1
+
+    wider = tiny_config().model_copy(deep=True)
+    wider.model = wider.model.model_copy(update={"first_feats_dim": 16})
+    wider.optim = config.optim
+    with pytest.raises(ValueError, match="does not fit"):
+        Trainer(wider, tmp_path / "bad", device="cpu", progress=False)._build(resume=False)
