@@ -53,8 +53,9 @@ def sweep(sequences: list[Path], checkpoint: str, keypoints: list[int], ransacs:
         seq = KittiSequence(seq_dir)
         cam = seq.Tr @ seq.poses_lidar @ invert(seq.Tr)
         for i, j in kitti_pair_indices(cam[:, :3, 3])[:max_pairs]:
-            src, tgt = (base.prepare(clean_cloud(seq.scan(k)[0], Config().preprocess).xyz) for k in (j, i))
-            t0 = time.perf_counter()
+            clouds = [clean_cloud(seq.scan(k)[0], Config().preprocess).xyz for k in (j, i)]
+            t0 = time.perf_counter()  # a pair's network time includes preparing both frames (pyramid, encoder)
+            src, tgt = (base.prepare(c) for c in clouds)
             fs, ft, _ = base.features(src, tgt)
             net_ms = (time.perf_counter() - t0) * 1e3
             cases.append((src.points, tgt.points, fs, ft, invert(seq.poses_lidar[i]) @ seq.poses_lidar[j], net_ms))
@@ -75,7 +76,8 @@ def sweep(sequences: list[Path], checkpoint: str, keypoints: list[int], ransacs:
                 rre.append(e[0] if r.success else np.inf)
                 rte.append(e[1] if r.success else np.inf)
             summary = kitti_registration_summary(np.array(rre), np.array(rte))
-            rows.append({"ransac": ransac, "keypoints": k, "pairs": len(cases), "seeds": seeds, **summary,
+            rows.append({"ransac": ransac, "keypoints": k, **summary, "trials": summary["pairs"],
+                         "pairs": len(cases), "seeds": seeds,
                          "ms_per_pair": float(np.mean(ms)), "global_ms": float(np.mean(global_ms))})
             print(json.dumps(rows[-1]))
     return rows
