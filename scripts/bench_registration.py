@@ -86,9 +86,7 @@ def sweep(sequences: list[Path], checkpoint: str, keypoints: list[int], ransacs:
 def odometry_timing(sequence: Path, checkpoint: str, frames: int) -> list:
     from hd2reg_ros.config import Config
     from hd2reg_ros.data.kitti import KittiSequence
-    from hd2reg_ros.config import ModelConfig
-    from hd2reg_ros.model.checkpoint import load_checkpoint
-    from hd2reg_ros.model.hd2reg import HD2RegNet
+    from hd2reg_ros.model.checkpoint import load_checkpoint, model_from_checkpoint
     from hd2reg_ros.odometry import Odometry
     from hd2reg_ros.registration.hd2reg_registrar import SHIPPED_CHECKPOINT, HD2RegRegistrar
 
@@ -96,11 +94,9 @@ def odometry_timing(sequence: Path, checkpoint: str, frames: int) -> list:
     scans = [(int(seq.times_ns[i]), seq.scan(i)[0]) for i in range(frames)]
     rows = []
     for norm in ("instance", "cloud_instance"):
-        data = load_checkpoint(checkpoint or SHIPPED_CHECKPOINT)
-        mc = ModelConfig.model_validate(data["model_config"]).model_copy(update={"norm": norm})
-        model = HD2RegNet(mc)
-        model.load_state_dict(data["state_dict"])  # the norms hold no weights
-        model.eval()
+        data = load_checkpoint(checkpoint or SHIPPED_CHECKPOINT)  # the norms hold no weights: any norm loads
+        data["model_config"] = {**data["model_config"], "norm": norm}
+        model, mc = model_from_checkpoint(data, "cpu")
         odo = Odometry(HD2RegRegistrar(Config(), model=model, model_config=mc), Config())
         ms, stages = [], {}
         for stamp, xyz in scans:

@@ -100,12 +100,12 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
     Q = np.ascontiguousarray(tgt_pts[pairs[:, 1]], dtype=np.float64)
     d2 = distance * distance
     best_count, best_T, done, needed = -1, np.eye(4), 0, float(max_iterations)
+    i, j = np.triu_indices(ransac_n, 1)  # the sample's point pairs for the edge-length check
     while done < min(needed, max_iterations):
         b = int(min(batch, max_iterations - done))
         idx = rng.integers(0, k, size=(b, ransac_n))
         done += b
         ps, qs = P[idx], Q[idx]  # (b, n, 3)
-        i, j = np.triu_indices(ransac_n, 1)
         ls = np.linalg.norm(ps[:, i] - ps[:, j], axis=2)
         lt = np.linalg.norm(qs[:, i] - qs[:, j], axis=2)
         # Samples with a repeated correspondence fail here too (a zero edge is not >= 0.9 of a non-zero one,
