@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from ..config import Config
 from ..geometry.se3 import transform_points
@@ -75,6 +76,11 @@ class HD2RegRegistrar:
         self.model, self.model_config = model, model_config
 
     # -- preparation and network ----------------------------------------------------------------------------------
+    @property
+    def overlap_gate(self) -> float:
+        """Distance [m] within which an aligned source point counts as overlapping the target (two voxels)."""
+        return 2.0 * self.model_config.first_voxel
+
     @property
     def min_points(self) -> int:
         """Voxelised points a cloud needs before registration is attempted."""
@@ -206,17 +212,22 @@ class HD2RegRegistrar:
             T = self._gicp(src, tgt, T)
             timings["refine"] = (time.perf_counter() - t0) * 1e3
 
-        # Geometry check on the fitted pairs (or the coarse inliers): a plane or a corridor gives a transform that is
-        # arbitrary along its free directions, whatever the descriptors say.
-        used = local.pairs if len(local.pairs) >= 6 else anchors
-        warped = transform_points(T, src[used[:, 0]])
+        # Geometry check on the scene overlap (every source point with a target point within two voxels after
+        # alignment), not on the fitted pairs: a plane or a corridor gives a transform that is arbitrary along its
+        # free directions, whatever the descriptors say, while fine pairs clustered on a few surfaces of a
+        # well-constrained scene do not (measured: a correct urban pair, 0.5 deg / 6 cm, was reported as
+        # degenerate from its 570 fine pairs; its 8,000 overlap points constrain all six directions).
+        warped = transform_points(T, src)
+        dist, nn = cKDTree(tgt).query(warped, distance_upper_bound=self.overlap_gate)
+        overlap = np.isfinite(dist)
+        counts["overlap_points"] = int(overlap.sum())
         if target_normals is None:
             target_normals = _normals(tgt, radius=3.0 * self.model_config.first_voxel)
-        normals = target_normals[used[:, 1]]
-        info = point_to_plane_information(warped, normals)
-        residual = np.linalg.norm(warped - tgt[used[:, 1]], axis=1)
-        kwargs = dict(fitness=coarse.fitness, inlier_rmse=float(np.sqrt(np.mean(residual ** 2))), information=info,
-                      counts=counts, timings_ms=timings)
+        info = point_to_plane_information(warped[overlap], target_normals[nn[overlap]]) if overlap.sum() >= 6 \
+            else None
+        rmse = float(np.sqrt(np.mean(dist[overlap] ** 2))) if overlap.any() else float("nan")
+        kwargs = dict(fitness=coarse.fitness, inlier_rmse=rmse, information=info, counts=counts,
+                      timings_ms=timings)
         reason = degeneracy_reason(info)
         if reason:
             return RegistrationResult.failure(reason, **kwargs)

@@ -97,6 +97,22 @@ def test_single_plane_is_a_failure_with_reason():
     np.testing.assert_array_equal(result.T_target_source, np.eye(4))
 
 
+def test_matches_on_one_plane_of_a_constrained_scene_are_not_degenerate(pair):
+    """Degeneracy is judged on the scene overlap: correct matches that all lie on the ground of a scene with walls
+    and poles fix the transform (point to point) and must not be reported as degenerate."""
+    src, tgt, T_gt = pair
+    rng = np.random.default_rng(6)
+    fs, ft = oracle_outputs(src, tgt, T_gt, rng, outlier_fraction=0.3)
+    off_ground = transform_points(T_gt, src)[:, 2] > 0.2
+    for key in ("f_low", "f_high"):
+        noise = rng.normal(size=(int(off_ground.sum()), fs[key].shape[1]))
+        fs[key][off_ground] = noise / np.linalg.norm(noise, axis=1, keepdims=True)
+    result = matcher().register_features(src, tgt, fs, ft)
+    assert result.success, result.reason
+    assert rre_deg(result.T_target_source, T_gt) < 0.1 and rte_m(result.T_target_source, T_gt) < 0.05
+    assert result.counts["overlap_points"] > 0.5 * len(src)
+
+
 def test_no_support_is_a_failure_with_reason(pair):
     src, tgt, _ = pair
     rng = np.random.default_rng(4)
