@@ -39,7 +39,7 @@ register_node:
       fine_max_pairs: 2000
       min_fine_pairs: 20
       weighted_svd: true
-      refine: none
+      refine: gicp
     odometry:
       step: 1
       max_translation_m: 5.0

@@ -150,7 +150,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 
     command = "hd2reg benchmark " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "hd2reg benchmark"
     path = run_benchmark(args.out, args.work, checkpoint=args.checkpoint, frames=args.frames,
-                         max_pairs=args.max_pairs, progress=not args.quiet, command=command.strip())
+                         max_pairs=args.max_pairs, progress=not args.quiet, command=command.strip(),
+                         pair_frames=args.pair_frames)
     print(path.read_text())
     return 0
 
@@ -297,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--checkpoint", default=None, help="HD2Reg model (default: the one shipped in the package)")
     bm.add_argument("--frames", type=int, default=100, help="frames per held-out synthetic sequence")
     bm.add_argument("--max-pairs", type=int, default=0, help="cap on KITTI-protocol pairs per sequence")
+    bm.add_argument("--pair-frames", type=int, default=200, help="frames per pair-only held-out sequence")
     bm.add_argument("--quiet", action="store_true")
     bm.set_defaults(func=cmd_benchmark)
 

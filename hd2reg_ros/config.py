@@ -125,8 +125,8 @@ class HD2RegConfig(_Section):
     fine_max_pairs: int = Field(2000, ge=3, description="best-scored fine pairs kept for the SVD")
     min_fine_pairs: int = Field(20, ge=3, description="fewer fine pairs: keep the coarse transform")
     weighted_svd: bool = Field(True, description="weight the SVD by S^L * O of both points")
-    refine: Literal["none", "gicp"] = Field("none", description="optional small_gicp refinement after the local "
-                                                                "stage")
+    refine: Literal["none", "gicp"] = Field("gicp", description="small_gicp GICP from the local stage's result "
+                                                                "('none': the paper's pipeline, SVD last)")
 
 
 class RegistrationConfig(_Section):

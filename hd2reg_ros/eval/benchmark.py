@@ -25,10 +25,15 @@ from ..registration.factory import make_registrar
 from ..registration.preprocess import clean_cloud
 from ..train.pairs import kitti_pair_indices
 from .odometry_report import write_odometry_outputs
-from .pair_protocol import registrar_function, run_pair_protocol
+from .pair_protocol import registrar_function, run_pair_protocol, summarise_pairs
 from .peers import KissIcpOdometry, SmallGicpOdometry, run_frame_odometry, small_gicp_pair
 
-HELD_OUT = ((990, "urban", False), (991, "suburban", True))  # (seed, style, flat ground); never in training
+# (seed, style, flat ground); never in training (100-159) or validation (900-903).
+HELD_OUT = ((990, "urban", False), (991, "suburban", True))  # odometry and pairs
+HELD_OUT_PAIRS = ((992, "urban", False), (993, "suburban", False), (994, "road", False),
+                  (995, "urban", True))  # pairs only: more pairs make the RR figure finer than 1/17
+OURS, OURS_REFINED = "HD2Reg (paper: SVD)", "HD2Reg + GICP (default)"
+ALL_PAIRS = "all held-out"
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 
 
@@ -52,29 +57,35 @@ def _fmt(v, spec: str) -> str:
 
 
 class Benchmark:
-    def __init__(self, work: Path, checkpoint: str | None, frames: int, max_pairs: int, progress: bool):
+    def __init__(self, work: Path, checkpoint: str | None, frames: int, max_pairs: int, progress: bool,
+                 pair_frames: int = 200):
         self.work, self.frames, self.max_pairs, self.progress = Path(work), frames, max_pairs, progress
+        self.pair_frames = pair_frames
         base = Config()
         ours = {"registration.backend": "hd2reg"}
         if checkpoint:
             ours["hd2reg.checkpoint"] = checkpoint
-        self.configs = {"HD2Reg (ours)": base.with_overrides(ours),
-                        "HD2Reg + GICP refine": base.with_overrides({**ours, "hd2reg.refine": "gicp"}),
+        self.configs = {OURS: base.with_overrides({**ours, "hd2reg.refine": "none"}),
+                        OURS_REFINED: base.with_overrides({**ours, "hd2reg.refine": "gicp"}),
                         "FPFH+RANSAC+ICP": base.with_overrides({"registration.backend": "fpfh"})}
         self.registrars = {name: make_registrar(c) for name, c in self.configs.items()}
         # The refined variant shares the network with the plain one (one model in memory, same weights).
-        plain, refined = self.registrars["HD2Reg (ours)"], self.registrars["HD2Reg + GICP refine"]
+        plain, refined = self.registrars[OURS], self.registrars[OURS_REFINED]
         refined.model, refined.model_config = plain.model, plain.model_config
         self.odometry_rows: list[dict] = []
         self.pair_rows: list[dict] = []
+        self._pair_results: dict[str, list] = {}  # method -> PairRows over every sequence, for the total row
         self.real_rows: list[dict] = []
 
-    def sequences(self) -> list[tuple[str, Path]]:
+    def sequences(self, pairs_only: bool = False) -> list[tuple[str, Path]]:
+        """Generate (once) and list the held-out sequences: odometry ones, or the pair-only ones."""
+        recipes, frames, first = (HELD_OUT_PAIRS, self.pair_frames, len(HELD_OUT)) if pairs_only else \
+            (HELD_OUT, self.frames, 0)
         out = []
-        for k, (seed, style, flat) in enumerate(HELD_OUT):
+        for k, (seed, style, flat) in enumerate(recipes, start=first):
             seq = self.work / "kitti" / "sequences" / f"{k:02d}"
-            if not (seq / "times.txt").exists() or len(list((seq / "velodyne").glob("*.bin"))) != self.frames:
-                generate_sequence(self.work / "kitti", frames=self.frames, seed=seed, sequence=f"{k:02d}",
+            if not (seq / "times.txt").exists() or len(list((seq / "velodyne").glob("*.bin"))) != frames:
+                generate_sequence(self.work / "kitti", frames=frames, seed=seed, sequence=f"{k:02d}",
                                   sensor="hdl64", style=style, flat_ground=flat, progress=self.progress)
             out.append((f"seed {seed} {style}{' flat' if flat else ''}", seq))
         return out
@@ -89,9 +100,8 @@ class Benchmark:
             for i in idx:
                 yield int(seq.times_ns[i]), seq.scan(i)[0]
 
-        # The GICP-refined variant is judged on pairs and real scans only (it doubles the odometry run time).
-        methods = {name: None for name in self.configs if "refine" not in name} | {
-            "KISS-ICP": KissIcpOdometry, "small_gicp": SmallGicpOdometry}
+        methods = {name: None for name in self.configs} | {"KISS-ICP": KissIcpOdometry,
+                                                             "small_gicp": SmallGicpOdometry}
         for name, peer in methods.items():
             slug = "".join(ch if ch.isalnum() else "_" for ch in name.lower()).strip("_")
             out = self.work / "odometry" / seq_dir.name / f"{slug}_step{step}"
@@ -121,8 +131,14 @@ class Benchmark:
         functions = {name: registrar_function(r) for name, r in self.registrars.items()}
         functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
         for name, fn in functions.items():
-            _, m = run_pair_protocol(fn, clouds, seq.poses_lidar, pairs, progress=self.progress)
+            rows, m = run_pair_protocol(fn, clouds, seq.poses_lidar, pairs, progress=self.progress)
             self.pair_rows.append({"sequence": label, "method": name, **m})
+            self._pair_results.setdefault(name, []).extend(rows)
+
+    def pair_totals(self) -> None:
+        """One row per method over the pairs of every held-out sequence."""
+        for name, rows in self._pair_results.items():
+            self.pair_rows.append({"sequence": ALL_PAIRS, "method": name, **summarise_pairs(rows)})
 
     def real(self) -> None:
         cases = []
@@ -152,10 +168,14 @@ class Benchmark:
     def markdown(self, command: str) -> str:
         lines = ["# Benchmarks", "", f"Generated by `{command}` on {time.strftime('%Y-%m-%d')}.", "",
                  f"Machine: {machine()}.", "",
-                 "Synthetic sequences are held out (seeds 990/991 are used neither for training, 100-159, nor for "
-                 "validation, 900-903), 10 Hz HDL-64-like scans. Drift is the KITTI devkit's translational error "
+                 "Synthetic sequences are held out (seeds 990-995 are used neither for training, 100-159, nor "
+                 "for validation, 900-903), 10 Hz HDL-64-like scans; 990/991 serve odometry and pairs, 992-995 "
+                 f"({self.pair_frames} frames each) pairs only. Drift is the KITTI devkit's translational error "
                  "(segments as listed: 100-800 m, or 10-80 m when a sequence is shorter than 100 m), in the "
                  "camera-0 convention like KITTI. Times are per frame / per pair on this machine.", "",
+                 f"{OURS}: the paper's pipeline, global RANSAC on F^H keypoints then local F^L matching and a "
+                 f"weighted SVD. {OURS_REFINED}: the same plus small_gicp GICP from that result "
+                 "(`hd2reg.refine: gicp`, the configuration default).", "",
                  "## Odometry", "",
                  "| sequence | step | method | drift % | rot. drift deg/100 m | segments m | ATE m | ms/frame | "
                  "frame status |", "|---|---|---|---|---|---|---|---|---|"]
@@ -190,6 +210,7 @@ def render(results_json: str | Path, out_md: str | Path, command: str) -> Path:
     data = json.loads(Path(results_json).read_text(encoding="utf-8"))
     bench = Benchmark.__new__(Benchmark)
     bench.odometry_rows, bench.pair_rows, bench.real_rows = data["odometry"], data["pairs"], data["real"]
+    bench.pair_frames = data.get("pair_frames", 200)
     out_md = Path(out_md)
     out_md.write_text(bench.markdown(command) + "\n", encoding="utf-8")
     return out_md
@@ -197,17 +218,20 @@ def render(results_json: str | Path, out_md: str | Path, command: str) -> Path:
 
 def run_benchmark(out_md: str | Path, work: str | Path, checkpoint: str | None = None, frames: int = 100,
                   max_pairs: int = 0, steps: tuple[int, ...] = (1, 5), progress: bool = True,
-                  command: str = "hd2reg benchmark") -> Path:
-    bench = Benchmark(Path(work), checkpoint, frames, max_pairs, progress)
+                  command: str = "hd2reg benchmark", pair_frames: int = 200) -> Path:
+    bench = Benchmark(Path(work), checkpoint, frames, max_pairs, progress, pair_frames)
     for label, seq in bench.sequences():
         for step in steps:
             bench.odometry(label, seq, step)
         bench.pairs(label, seq)
+    for label, seq in bench.sequences(pairs_only=True):
+        bench.pairs(label, seq)
+    bench.pair_totals()
     bench.real()
     out_md = Path(out_md)
     out_md.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text(bench.markdown(command) + "\n", encoding="utf-8")
     with open(Path(work) / "benchmark.json", "w", encoding="utf-8") as f:
-        json.dump({"odometry": bench.odometry_rows, "pairs": bench.pair_rows, "real": bench.real_rows}, f, indent=2,
+        json.dump({"pair_frames": bench.pair_frames, "odometry": bench.odometry_rows, "pairs": bench.pair_rows, "real": bench.real_rows}, f, indent=2,
                   default=str)
     return out_md

@@ -41,12 +41,18 @@ def run_pair_protocol(register: Callable[[np.ndarray, np.ndarray], tuple[np.ndar
         ms = (time.perf_counter() - t0) * 1e3
         rre, rte = pair_errors(T, T_gt)
         rows.append(PairRow(i, j, float(np.linalg.norm(T_gt[:3, 3])), rre, rte, ms, bool(ok), reason))
+    return rows, summarise_pairs(rows)
+
+
+def summarise_pairs(rows: list[PairRow]) -> dict:
+    """``kitti_registration_summary`` of the rows plus ``mean_ms`` and ``failures_reported`` (a reported failure
+    counts as a miss in RR); NaN figures become None (JSON)."""
     rre = np.array([r.rre_deg if r.success else np.inf for r in rows])
     rte = np.array([r.rte_m if r.success else np.inf for r in rows])
     summary = kitti_registration_summary(rre, rte)
     summary.update(mean_ms=float(np.mean([r.ms for r in rows])) if rows else float("nan"),
                    failures_reported=int(sum(not r.success for r in rows)))
-    return rows, {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in summary.items()}
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in summary.items()}
 
 
 def registrar_function(registrar) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, bool, str]]:

@@ -58,6 +58,25 @@ def test_recovers_transform_with_oracle_descriptors(pair):
     assert {"global", "local"} <= set(result.timings_ms)
 
 
+def test_gicp_refinement_is_the_last_stage_and_only_when_configured(pair):
+    src, tgt, T_gt = pair
+    fs, ft = oracle_outputs(src, tgt, T_gt, np.random.default_rng(0), outlier_fraction=0.5)
+    plain = matcher(refine="none").register_features(src, tgt, fs, ft)
+    refined = matcher(refine="gicp").register_features(src, tgt, fs, ft)
+    assert plain.success and refined.success
+    assert "refine" not in plain.timings_ms and "refine" in refined.timings_ms
+    assert rre_deg(refined.T_target_source, T_gt) < 0.05 and rte_m(refined.T_target_source, T_gt) < 0.01
+
+
+def test_gicp_refinement_pulls_a_close_start_onto_the_surface(pair):
+    src, tgt, T_gt = pair
+    rng = np.random.default_rng(8)
+    start = random_transform(rng, max_angle_deg=1.0, max_translation=0.2) @ T_gt
+    assert rre_deg(start, T_gt) > 0.2 or rte_m(start, T_gt) > 0.05
+    T = matcher()._gicp(src, tgt, start)
+    assert rre_deg(T, T_gt) < 0.05 and rte_m(T, T_gt) < 0.01
+
+
 def test_global_stage_within_ransac_tolerance_at_70_percent_outliers(pair):
     src, tgt, T_gt = pair
     rng = np.random.default_rng(1)
