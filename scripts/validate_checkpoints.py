@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("checkpoints", nargs="+")
     ap.add_argument("--work", default="results/validation", help="where the validation sequences are generated")
     ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--refine", nargs="+", default=["none", "gicp"], choices=["none", "gicp"])
     args = ap.parse_args()
     data = validation_pairs(Path(args.work), args.frames)
     print(f"{sum(len(p) for _, _, p in data)} validation pairs (seeds {', '.join(str(s) for s, _ in VALIDATION)})")
@@ -50,7 +51,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for path in args.checkpoints:
         plain = HD2RegRegistrar(Config().with_overrides({"hd2reg.checkpoint": path, "hd2reg.refine": "none"}))
-        for refine in ("none", "gicp"):
+        for refine in args.refine:
             config = Config().with_overrides({"hd2reg.checkpoint": path, "hd2reg.refine": refine})
             registrar = HD2RegRegistrar(config, model=plain.model, model_config=plain.model_config)
             rows = []
