@@ -65,7 +65,9 @@ def sweep(sequences: list[Path], checkpoint: str, keypoints: list[int], ransacs:
             rre, rte, ms, global_ms = [], [], [], []
             # Keypoint sampling and RANSAC are random: every pair is registered under several seeds.
             for seed, (src, tgt, fs, ft, T_gt, net_ms) in ((r, c) for r in range(seeds) for c in cases):
-                reg = HD2RegRegistrar(Config().with_overrides({**(overrides or {}), "hd2reg.keypoints": k,
+                # The GICP stage is off unless --set turns it on: the sweep judges the global/local matching.
+                reg = HD2RegRegistrar(Config().with_overrides({"hd2reg.refine": "none", **(overrides or {}),
+                                                               "hd2reg.keypoints": k,
                                                                "hd2reg.ransac": ransac, "registration.seed": seed}),
                                       model_config=base.model_config)
                 t0 = time.perf_counter()
@@ -123,6 +125,7 @@ def markdown(out: dict, command: str) -> str:
         r0 = out["sweep"][0]
         lines += [f"## Keypoints x coarse RANSAC ({r0['pairs']} KITTI-protocol pairs of the held-out sequences x "
                   f"{r0['seeds']} registration seeds)", "",
+                  "The SVD-last pipeline (`hd2reg.refine: none` unless `--set` says otherwise).", "",
                   "| RANSAC | keypoints | RR | RRE mean deg | RTE mean m | RRE median | RTE median | ms/pair | "
                   "global stage ms |", "|---|---|---|---|---|---|---|---|---|"]
         for r in out["sweep"]:
