@@ -15,11 +15,9 @@ from pathlib import Path
 from hd2reg_ros.config import Config
 from hd2reg_ros.data.kitti import KittiSequence
 from hd2reg_ros.data.synthetic.world import generate_sequence
-from hd2reg_ros.eval.pair_protocol import registrar_function, run_pair_protocol, summarise_pairs
-from hd2reg_ros.geometry.se3 import invert
+from hd2reg_ros.eval.pair_protocol import (kitti_protocol_pairs, registrar_function, run_pair_protocol,
+                                          summarise_pairs)
 from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
-from hd2reg_ros.registration.preprocess import clean_cloud
-from hd2reg_ros.train.pairs import kitti_pair_indices
 
 VALIDATION = ((900, "urban"), (901, "suburban"), (902, "road"))  # the trainer's validation seeds
 
@@ -32,8 +30,7 @@ def validation_pairs(work: Path, frames: int) -> list[tuple[dict, object, list]]
         if not (seq_dir / "times.txt").exists():
             generate_sequence(work, frames=frames, seed=seed, sequence=f"{k:02d}", sensor="hdl64", style=style)
         seq = KittiSequence(seq_dir)
-        pairs = kitti_pair_indices((seq.Tr @ seq.poses_lidar @ invert(seq.Tr))[:, :3, 3])
-        clouds = {i: clean_cloud(seq.scan(i)[0], Config().preprocess).xyz for p in pairs for i in p}
+        clouds, pairs = kitti_protocol_pairs(seq)
         out.append((clouds, seq.poses_lidar, pairs))
     return out
 

@@ -23,9 +23,8 @@ from ..geometry.se3 import invert, rre_deg, rte_m
 from ..odometry import Odometry, run_sequence
 from ..registration.factory import make_registrar
 from ..registration.preprocess import clean_cloud
-from ..train.pairs import kitti_pair_indices
 from .odometry_report import write_odometry_outputs
-from .pair_protocol import registrar_function, run_pair_protocol, summarise_pairs
+from .pair_protocol import kitti_protocol_pairs, registrar_function, run_pair_protocol, summarise_pairs
 from .peers import KissIcpOdometry, SmallGicpOdometry, run_frame_odometry, small_gicp_pair
 
 # (seed, style, flat ground); never in training (100-159) or validation (900-903).
@@ -124,10 +123,7 @@ class Benchmark:
 
     def pairs(self, label: str, seq_dir: Path) -> None:
         seq = KittiSequence(seq_dir)
-        cam = seq.Tr @ seq.poses_lidar @ invert(seq.Tr)
-        pairs = kitti_pair_indices(cam[:, :3, 3])[: self.max_pairs or None]
-        needed = {i for p in pairs for i in p}
-        clouds = {i: clean_cloud(seq.scan(i)[0], Config().preprocess).xyz for i in sorted(needed)}
+        clouds, pairs = kitti_protocol_pairs(seq, self.max_pairs)
         functions = {name: registrar_function(r) for name, r in self.registrars.items()}
         functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
         for name, fn in functions.items():
@@ -232,6 +228,6 @@ def run_benchmark(out_md: str | Path, work: str | Path, checkpoint: str | None =
     out_md.parent.mkdir(parents=True, exist_ok=True)
     out_md.write_text(bench.markdown(command) + "\n", encoding="utf-8")
     with open(Path(work) / "benchmark.json", "w", encoding="utf-8") as f:
-        json.dump({"pair_frames": bench.pair_frames, "odometry": bench.odometry_rows, "pairs": bench.pair_rows, "real": bench.real_rows}, f, indent=2,
-                  default=str)
+        json.dump({"pair_frames": bench.pair_frames, "odometry": bench.odometry_rows, "pairs": bench.pair_rows,
+                   "real": bench.real_rows}, f, indent=2, default=str)
     return out_md

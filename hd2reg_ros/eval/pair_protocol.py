@@ -55,6 +55,20 @@ def summarise_pairs(rows: list[PairRow]) -> dict:
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in summary.items()}
 
 
+def kitti_protocol_pairs(seq, max_pairs: int = 0, preprocess=None) -> tuple[dict[int, np.ndarray], list]:
+    """The protocol's pairs of a KITTI-layout sequence (camera-0 positions, ~10 m) and the cleaned clouds they
+    need: ({frame: (N, 3)}, [(target i, source j), ...]); ``max_pairs`` 0 = all."""
+    from ..config import Config
+    from ..registration.preprocess import clean_cloud
+    from ..train.pairs import kitti_pair_indices
+
+    preprocess = preprocess or Config().preprocess
+    cam = seq.Tr @ seq.poses_lidar @ invert(seq.Tr)
+    pairs = kitti_pair_indices(cam[:, :3, 3])[: max_pairs or None]
+    clouds = {i: clean_cloud(seq.scan(i)[0], preprocess).xyz for i in sorted({i for p in pairs for i in p})}
+    return clouds, pairs
+
+
 def registrar_function(registrar) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, bool, str]]:
     """Adapt a project registrar (``register(source, target) -> RegistrationResult``) to the protocol."""
     def register(source: np.ndarray, target: np.ndarray):

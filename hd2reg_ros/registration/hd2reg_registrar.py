@@ -215,8 +215,7 @@ class HD2RegRegistrar:
         # Geometry check on the scene overlap (every source point with a target point within two voxels after
         # alignment), not on the fitted pairs: a plane or a corridor gives a transform that is arbitrary along its
         # free directions, whatever the descriptors say, while fine pairs clustered on a few surfaces of a
-        # well-constrained scene do not (measured: a correct urban pair, 0.5 deg / 6 cm, was reported as
-        # degenerate from its 570 fine pairs; its 8,000 overlap points constrain all six directions).
+        # well-constrained scene do not (test_matches_on_one_plane_of_a_constrained_scene_are_not_degenerate).
         warped = transform_points(T, src)
         dist, nn = cKDTree(tgt).query(warped, distance_upper_bound=self.overlap_gate)
         overlap = np.isfinite(dist)
