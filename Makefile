@@ -41,4 +41,4 @@ clean:
 
 benchmark: $(STAMP)
 	$(BIN)/python -m pip install -q -r requirements-bench.txt
-	$(BIN)/hd2reg benchmark --out docs/BENCHMARKS.md --work results/benchmark
+	$(BIN)/hd2reg benchmark --out docs/BENCHMARKS.md --work results/benchmark $(if $(wildcard ../shared/data/real),--real-data ../shared/data/real)

@@ -65,11 +65,15 @@ class OdometryConfig(_Section):
                                     description="consecutive rejected frames bridged by the motion prior before "
                                                 "the odometry reports itself lost")
     use_prior_as_initial_guess: bool = Field(True, description="also refine from the motion prior and keep the "
-                                                               "better-supported of the two results")
+                                                               "better-supported of the two results (fpfh: "
+                                                               "always; hd2reg with refine gicp: when its result "
+                                                               "departs from the prior; hd2reg with refine none: "
+                                                               "no effect, the paper's pipeline is global)")
 
 
 class ModelConfig(_Section):
-    """HD2Reg network (KPConv-FCN + overlap attention + two descriptor levels). Presets: ``lidar``, ``indoor``.
+    """HD2Reg network (KPConv-FCN + overlap attention + two descriptor levels). Presets: ``lidar`` (the defaults),
+    ``indoor``.
 
     Widths follow the reference's block list from one knob, ``first_feats_dim`` f: encoder widths f/2, f, 2f, 4f,
     8f (the reference: f = 128 indoor, 256 KITTI); ``gnn_feats_dim`` is the attention width (reference 256).
@@ -87,8 +91,9 @@ class ModelConfig(_Section):
     dgcnn_k: int = Field(10, ge=1, description="kNN of the self (EdgeConv) layers")
     num_heads: int = Field(4, ge=1, description="heads of the cross-attention")
     norm: Literal["instance", "cloud_instance", "batch"] = Field(
-        "instance", description="normalisation of the KPConv blocks: 'instance' over the stacked pair (the "
-                                "reference), 'cloud_instance' per cloud (lets odometry encode each frame once)")
+        "cloud_instance", description="normalisation of the KPConv blocks: 'instance' over the stacked pair (the "
+                                      "reference), 'cloud_instance' per cloud (lets odometry encode each frame "
+                                      "once)")
     kernel_seed: int = Field(0, ge=0, description="seed of the kernel point rotations")
     neighbor_limits: list[int] = Field(default_factory=list,
                                        description="per-layer neighbour caps (calibrated from data, stored "
@@ -102,7 +107,7 @@ class ModelConfig(_Section):
     @classmethod
     def indoor(cls, **overrides: Any) -> "ModelConfig":
         return cls(**{"name": "indoor", "first_voxel": 0.025, "conv_radius": 2.5, "first_feats_dim": 128,
-                      "gnn_feats_dim": 256, **overrides})
+                      "gnn_feats_dim": 256, "norm": "instance", **overrides})
 
 
 class HD2RegConfig(_Section):
@@ -133,7 +138,9 @@ class RegistrationConfig(_Section):
     backend: Literal["fpfh", "hd2reg"] = Field("hd2reg", description="registration engine: the HD2Reg model "
                                                                      "(shipped) or the classical FPFH baseline")
     seed: int = Field(0, ge=0, description="seed of every random choice (RANSAC sampling)")
-    threads: int = Field(0, ge=0, description="CPU threads for neighbour searches (0 = all)")
+    threads: int = Field(0, ge=0, description="CPU threads of the hd2reg backend: neighbour searches, the "
+                                              "network (torch, process-wide) and GICP (0 = every core, torch "
+                                              "keeps its default); the fpfh backend runs on Open3D's own pool")
 
 
 class NodeConfig(_Section):
@@ -260,24 +267,35 @@ def load_config(path: str | Path | None = None) -> Config:
 
 
 class LossSection(_Section):
-    """Loss radii and weights. Radii left at null take the preset's value scaled to ``model.first_voxel``
-    (``hd2reg_ros.model.losses.LossConfig.for_lidar`` / ``for_indoor`` document the values)."""
+    """The loss and its detector policy: the one schema of these values, with their only defaults.
+
+    Radii and ``max_points`` left at null take the value of the preset of ``model.name``, the radii scaled to
+    ``model.first_voxel`` (``hd2reg_ros.model.losses.LossConfig.for_lidar`` / ``for_indoor`` document them);
+    ``LossConfig.resolve`` turns this section into the loss's resolved values.
+    """
 
     pos_radius: float | None = Field(None, gt=0.0, description="r^p: positives and correspondence filter [m]")
     local_neg_radius: float | None = Field(None, gt=0.0, description="r_L^n: inner radius of the local ring [m]")
     global_neg_radius: float | None = Field(None, gt=0.0, description="r_G^n: high-level negatives [m]")
     overlap_radius: float | None = Field(None, gt=0.0, description="overlap-label radius [m]")
-    max_points: int = Field(512, ge=8, description="sampled correspondences per pair")
+    max_points: int | None = Field(None, ge=8, description="sampled correspondences per pair (null = the preset's: "
+                                                           "512 lidar, 256 indoor)")
     w_low: float = Field(0.5, ge=0.0, description="weight of the low-level circle loss")
     w_high: float = Field(1.0, ge=0.0, description="weight of the high-level circle loss")
     w_overlap: float = Field(1.0, ge=0.0, description="weight of the overlap loss")
-    detector_policy: Literal["warmup", "recall"] = Field(
-        "warmup", description="when the ranking loss switches on: after warm-up epochs (paper) or when the "
-                              "validation recall exceeds a threshold (released code)")
-    warmup_epochs: int = Field(2, ge=0, description="epochs before the detector loss (policy warmup)")
+    detector_policy: Literal["warmup", "inlier_ratio"] = Field(
+        "warmup", description="when the ranking loss is on: 'warmup' from epoch warmup_epochs on (the paper's "
+                              "pre-training), 'inlier_ratio' while the last validation inlier ratio exceeds "
+                              "inlier_ratio_threshold (the stand-in for the released code's switch on its "
+                              "validation recall; off before the first validation, and it can switch back off)")
+    warmup_epochs: int = Field(2, ge=0, description="epochs (of optim.epoch_steps steps) before the detector loss "
+                                                    "(policy warmup)")
     detach_detectors: bool = Field(False, description="the ranking loss trains the saliency rows of the output "
                                                       "heads only, not the shared descriptor features")
-    recall_threshold: float = Field(0.3, ge=0.0, le=1.0, description="validation recall trigger (policy recall)")
+    inlier_ratio_threshold: float = Field(0.3, ge=0.0, le=1.0,
+                                          description="validation inlier ratio (F^H nearest-neighbour matches within "
+                                                      "2 voxels) above which the detector loss is on (policy "
+                                                      "inlier_ratio)")
     reference_masking: bool = Field(False, description="circle-loss masked pairs enter the LSE as exp(0) (code)")
 
 
@@ -322,7 +340,7 @@ class OptimSection(_Section):
 class TrainConfig(_Section):
     """Root of a training run's configuration (``hd2reg train --config``)."""
 
-    model: ModelConfig = ModelConfig()
+    model: ModelConfig = Field(default_factory=ModelConfig.lidar)
     loss: LossSection = LossSection()
     data: DataSection = DataSection()
     optim: OptimSection = OptimSection()

@@ -54,9 +54,13 @@ class _Anchor:
 class Odometry:
     """Frame-to-frame odometry over any registrar with ``prepare`` / ``register_prepared``."""
 
-    def __init__(self, registrar: PreparedRegistrar, config: Config | None = None):
+    def __init__(self, registrar: PreparedRegistrar, config: Config | None = None, bridge_sparse: bool = True):
+        """bridge_sparse: a frame with fewer than ``preprocess.min_points`` points after cleaning is bridged by
+        the prior (True, the CLI: every frame gets a pose) or REJECTED without a pose and without touching the
+        odometry's state (False, the node: it publishes only poses that some measurement supports)."""
         self.registrar = registrar
         self.config = config or Config()
+        self.bridge_sparse = bridge_sparse
         self.reset()
 
     def reset(self) -> None:
@@ -68,6 +72,10 @@ class Odometry:
         self._index = 0
         self._bridged = 0
         self._rng = np.random.default_rng(self.config.registration.seed)
+
+    def reseed(self, seed: int) -> None:
+        """Re-seed the cleaning cap's generator (``preprocess.max_points``) without restarting the trajectory."""
+        self._rng = np.random.default_rng(seed)
 
     def _prediction(self, frames: int) -> np.ndarray:
         return np.eye(4) if self._velocity is None else scale_motion(self._velocity, frames)
@@ -96,6 +104,8 @@ class Odometry:
             self._anchor = _Anchor(stamp_ns, self.registrar.prepare(cloud.xyz), np.eye(4), 0)
             self._last_pose = np.eye(4)
             return OdometryStep(stamp_ns, INIT, np.eye(4), np.eye(4))
+        if too_few and not self.bridge_sparse:
+            return OdometryStep(stamp_ns, REJECTED, None, None, f"too few points ({cloud.n_points})")
 
         self._last_stamp = stamp_ns
         self._index += 1

@@ -40,11 +40,11 @@ def sweep(sequences: list[Path], checkpoint: str, keypoints: list[int], ransacs:
           seeds: int, overrides: dict | None = None) -> list:
     from hd2reg_ros.config import Config
     from hd2reg_ros.data.kitti import KittiSequence
+    from hd2reg_ros.eval.pair_protocol import kitti_pair_indices
     from hd2reg_ros.eval.registration_metrics import kitti_registration_summary, pair_errors
     from hd2reg_ros.geometry.se3 import invert
     from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
     from hd2reg_ros.registration.preprocess import clean_cloud
-    from hd2reg_ros.train.pairs import kitti_pair_indices
 
     base = HD2RegRegistrar(Config().with_overrides({"hd2reg.checkpoint": checkpoint}))
     # Network outputs do not depend on the matching settings: compute them once per pair.

@@ -1,4 +1,5 @@
-"""End to end through the CLI: synth -> bag -> odometry (bag and KITTI folder inputs), files and metrics."""
+"""End to end through the CLI: synth -> bag -> odometry (ROS 2 bag, ROS 1 bag and KITTI folder inputs), files and
+metrics."""
 
 import json
 
@@ -7,10 +8,14 @@ import pytest
 
 from hd2reg_ros.cli import main
 from hd2reg_ros.data.bag import count_messages, read_odometry
-from hd2reg_ros.eval.pose_files import read_kitti_poses, read_tum_poses
+from hd2reg_ros.data.pose_files import read_kitti_poses, read_tum_poses
 
 FRAMES = 8
 KEYS = {"frames", "drift_t_pct", "drift_r_deg_per_100m", "ate_m", "mean_ms", "hz", "backend"}
+
+
+def _reject_constant(name):
+    raise ValueError(f"non-strict JSON token {name}")
 
 
 @pytest.fixture(scope="module")
@@ -56,9 +61,39 @@ def test_odometry_on_kitti_folder_with_step(sequence):
     assert metrics["rpe_t_m"] < 0.1
 
 
+def test_odometry_on_ros1_bag(sequence, capsys):
+    # `hd2reg odometry run.bag` (a kitti2bag-style ROS 1 bag) reads the same frames and ground truth as the ROS 2
+    # bag of the same sequence, and runs end to end.
+    from ros1_bags import kitti_to_ros1_bag
+
+    from hd2reg_ros.data.sequence_source import open_sequence
+
+    root, seq = sequence
+    ros1 = kitti_to_ros1_bag(seq, root / "run.bag")
+    s1, s2 = open_sequence(ros1), open_sequence(root / "bag")
+    assert (s1.kind, s1.n_frames, s1.topic) == ("bag", FRAMES, "/kitti/velo/pointcloud")
+    np.testing.assert_allclose(s1.gt_poses_lidar, s2.gt_poses_lidar, atol=1e-9)
+    for (t1, xyz1), (t2, xyz2) in zip(s1.frames(), s2.frames(), strict=True):
+        assert t1 == t2
+        np.testing.assert_array_equal(xyz1, xyz2)
+    out = root / "odom_ros1"
+    assert main(["odometry", str(ros1), "--out", str(out), "--backend", "fpfh", "--max-frames", "3", "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text(), parse_constant=_reject_constant)
+    assert metrics["frames"] == 3 and metrics["input"] == str(ros1)
+    assert metrics["status_counts"] == {"init": 1, "ok": 2} and metrics["ate_m"] < 0.3
+    assert "translational drift" in capsys.readouterr().out
+
+
 def test_bad_input_is_a_clear_error(tmp_path, capsys):
     assert main(["odometry", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
     assert "no such input" in capsys.readouterr().err
+    (tmp_path / "notes.txt").write_text("not a bag")
+    assert main(["odometry", str(tmp_path / "notes.txt"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "neither a bag" in err and "ROS 1 .bag" in err and "KITTI sequence folder" in err
+    (tmp_path / "broken.bag").write_bytes(b"#ROSBAG V2.0\ntruncated")
+    assert main(["odometry", str(tmp_path / "broken.bag"), "--out", str(tmp_path / "o")]) == 2
+    assert "cannot read it as a ROS 1 bag" in capsys.readouterr().err
 
 
 def test_register_two_scans_prints_transform(sequence, tmp_path, capsys):

@@ -1,24 +1,33 @@
-"""ROS 2 bags (MCAP or SQLite3) through ``rosbags``, without rclpy or rosbag2_py.
+"""ROS bags through ``rosbags``, without rclpy, rosbag2_py or a ROS 1 install.
+
+Read: ROS 2 bags (a folder with ``metadata.yaml``, or a single ``.mcap`` / ``.db3`` file) and ROS 1 bags (a
+``.bag`` file, e.g. KITTI bags made by kitti2bag; their message definitions come from the bag's connections).
+Written: ROS 2 bags (MCAP or SQLite3).
 
 Writing: PointCloud2 clouds (encoded by :func:`encode_pointcloud2`), optional ground truth as
 ``nav_msgs/msg/Odometry`` (pose = ``T_odom_base``) and an optional static ``T_base_lidar`` on ``/tf_static``
 declared with transient-local offered QoS, so ``ros2 bag play`` re-offers it the way tf2's static listener needs.
 Reading: clouds with their *header* stamps (the bag timestamp is record time), odometry, static transforms and raw
-CDR bytes for replay without deserialising. Times are integer nanoseconds; transforms are ``T_a_b`` (map b into a).
+ROS 2 CDR bytes for replay (as stored for a ROS 2 bag, re-serialised from a ROS 1 bag). Times are integer
+nanoseconds; transforms are ``T_a_b`` (map b into a).
 """
 
 from __future__ import annotations
 
 import functools
 import heapq
+import struct
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rosbags.highlevel import AnyReader
+from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.rosbag1 import ReaderError as Rosbag1ReaderError
+from rosbags.rosbag2 import ReaderError as Rosbag2ReaderError
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
@@ -31,6 +40,10 @@ TFMESSAGE = "tf2_msgs/msg/TFMessage"
 TF_STATIC_TOPIC = "/tf_static"
 
 _STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+
+ROS1_MAGIC = b"#ROSBAG V2.0\n"  # first line of every ROS 1 bag (format 2.0, the only one rosbags reads)
+ROS2_FILE_SUFFIXES = (".mcap", ".db3")
+BAG_KINDS_TEXT = "a ROS 1 .bag file, a ROS 2 bag folder (with metadata.yaml) or a single .mcap/.db3 file"
 
 # What tf2's StaticTransformBroadcaster offers; without it a replayed /tf_static is volatile and never reaches
 # a transient-local static listener that starts late.
@@ -196,11 +209,64 @@ def write_bag(
     return path
 
 
-def _open(path: str | Path) -> AnyReader:
+def _has_ros1_magic(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(ROS1_MAGIC)) == ROS1_MAGIC
+    except OSError:
+        return False
+
+
+def bag_format(path: str | Path) -> str | None:
+    """``'ros1'``, ``'ros2'`` or None (not a bag) from the path alone, without opening it as a bag.
+
+    ROS 1: a file named ``*.bag`` or starting with the ROS 1 bag magic line. ROS 2: a folder with
+    ``metadata.yaml``, or a single ``.mcap`` / ``.db3`` file (rosbags reads those without metadata).
+    """
+    path = Path(path)
+    if path.is_dir():
+        return "ros2" if (path / "metadata.yaml").is_file() else None
+    if not path.is_file():
+        return None
+    suffix = path.suffix.lower()
+    if suffix == ".bag" or _has_ros1_magic(path):
+        return "ros1"
+    if suffix in ROS2_FILE_SUFFIXES:
+        return "ros2"
+    return None
+
+
+def is_bag(path: str | Path) -> bool:
+    """Whether ``path`` is a bag this module reads (see :func:`bag_format`)."""
+    return bag_format(path) is not None
+
+
+@contextmanager
+def _open(path: str | Path) -> Iterator[AnyReader]:
+    """An open AnyReader on a ROS 1 or ROS 2 bag; unreadable bags raise ValueError naming the path."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"bag {path} does not exist")
-    return AnyReader([path], default_typestore=typestore())
+    fmt = bag_format(path)
+    if fmt is None:
+        raise ValueError(f"{path} is not a bag: expected {BAG_KINDS_TEXT}")
+    if fmt == "ros1" and path.suffix != ".bag":
+        # rosbags tells ROS 1 from ROS 2 by the exact suffix.
+        raise ValueError(f"{path} is a ROS 1 bag but rosbags reads ROS 1 bags only when named *.bag: rename it")
+    try:
+        reader = AnyReader([path], default_typestore=typestore())
+        reader.open()
+    except (AnyReaderError, Rosbag1ReaderError, Rosbag2ReaderError) as e:
+        raise ValueError(f"{path}: cannot read it as a ROS {fmt[-1]} bag: {e}") from e
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
+def is_ros1(reader: AnyReader) -> bool:
+    """Whether an open reader holds ROS 1 bags (messages in ROS 1 serialisation, not CDR)."""
+    return not reader.is2
 
 
 def list_topics(path: str | Path) -> dict[str, str]:
@@ -308,17 +374,53 @@ def read_static_transform(path: str | Path) -> dict[tuple[str, str], np.ndarray]
 
 
 def iter_raw(path: str | Path, topic: str) -> Iterator[tuple[int, bytes, str]]:
-    """Iterate ``(bag timestamp ns, raw CDR bytes, msgtype)`` for ``topic`` without deserialising (for replay).
+    """Iterate ``(bag timestamp ns, ROS 2 CDR bytes, msgtype)`` for ``topic`` in bag order (for replay).
 
+    A ROS 2 bag's messages are passed through as stored, without deserialising. A ROS 1 bag's messages are
+    deserialised with the bag's own definitions and re-serialised as little-endian ROS 2 CDR with the Jazzy
+    typestore (the ROS 1 header's ``seq`` is dropped; a type Jazzy does not know raises ValueError at call time).
     Raises ValueError at call time when the topic is not in the bag.
     """
     with _open(path) as reader:
         if topic not in reader.topics:
             raise ValueError(f"topic {topic!r} is not in the bag; topics: {sorted(reader.topics)}")
+        if is_ros1(reader):
+            msgtype = str(reader.topics[topic].msgtype)
+            if msgtype not in typestore().types:
+                raise ValueError(f"{path}: ROS 1 type {msgtype} of {topic!r} has no ROS 2 (Jazzy) equivalent")
     return _iter_raw(Path(path), topic)
 
 
 def _iter_raw(path: Path, topic: str) -> Iterator[tuple[int, bytes, str]]:
+    ts = typestore()
     with _open(path) as reader:
+        ros1 = is_ros1(reader)
         for conn, timestamp, raw in _messages(reader, topic):
-            yield int(timestamp), bytes(raw), str(conn.msgtype)
+            msgtype = str(conn.msgtype)
+            if ros1:
+                # Field access by name: a ROS 1 message object serialises under the ROS 2 definition of its type.
+                data = bytes(ts.serialize_cdr(reader.deserialize(raw, msgtype), msgtype))
+            else:
+                data = bytes(raw)
+            yield int(timestamp), data, msgtype
+
+
+# CDR encapsulation (representation identifier, big-endian uint16) -> byte order, for plain (non-parameter-list)
+# CDR and XCDR2; in both a leading std_msgs/Header starts with int32 sec, uint32 nanosec right after it.
+_PLAIN_CDR = {0x0000: ">", 0x0001: "<", 0x0006: ">", 0x0007: "<"}
+
+
+def cdr_header_stamp_ns(data: bytes) -> int:
+    """Header stamp (int ns) of a serialised ROS 2 message whose first field is ``std_msgs/Header``.
+
+    Reads 12 bytes (encapsulation, sec, nanosec) instead of decoding the message: what replay needs per cloud.
+    Raises ValueError for a buffer too short or an encapsulation other than plain CDR / XCDR2.
+    """
+    if len(data) < 12:
+        raise ValueError(f"{len(data)} bytes is too short for a CDR message with a header")
+    (representation,) = struct.unpack_from(">H", data, 0)
+    order = _PLAIN_CDR.get(representation)
+    if order is None:
+        raise ValueError(f"unsupported CDR encapsulation 0x{representation:04x}")
+    sec, nanosec = struct.unpack_from(f"{order}iI", data, 4)
+    return sec * 1_000_000_000 + nanosec

@@ -22,7 +22,7 @@ from typing import Iterable
 import numpy as np
 
 from .cloud_io import read_points
-from ..eval.pose_files import read_kitti_poses, write_kitti_poses
+from .pose_files import read_kitti_poses, write_kitti_poses
 
 # KITTI odometry sequence 00 Tr (T_cam0_velo, from its calib.txt), rotation projected onto SO(3) so the
 # synthetic camera poses are exactly rigid. It maps LiDAR x-forward / z-up onto camera z-forward / y-down.

@@ -1,6 +1,6 @@
 """ROS-free ``sensor_msgs/PointCloud2`` codec in numpy.
 
-No wheel provides ``sensor_msgs_py`` on these machines (see ../shared/docs/environment.md), so this module does
+No wheel provides ``sensor_msgs_py`` (it ships only with a full ROS install), so this module does
 the same job on plain fields: ``data`` bytes, ``fields``, ``point_step``, ``row_step``, ``width``, ``height``.
 The node (rclpy messages), the bag tools (rosbags messages) and the tests all call it unchanged.
 

@@ -1,4 +1,4 @@
-"""One reader for the two kinds of sequence a user has: a KITTI-layout folder or a ROS 2 bag.
+"""One reader for the two kinds of sequence a user has: a KITTI-layout folder or a bag (ROS 1 or ROS 2).
 
 Both yield ``(stamp_ns, xyz)`` frames in the LiDAR frame and, when they carry it, ground truth as LiDAR poses
 ``T_lidar0_lidari``. A bag's ground truth is the ``nav_msgs/Odometry`` of the base frame; the LiDAR pose follows from
@@ -19,7 +19,7 @@ from ..geometry.se3 import invert
 @dataclass
 class SequenceSource:
     path: Path
-    kind: str  # "kitti" | "bag"
+    kind: str  # "kitti" | "bag" (ROS 1 or ROS 2)
     n_frames: int
     gt_poses_lidar: np.ndarray | None  # (N, 4, 4) T_lidar0_lidari, or None
     Tr: np.ndarray | None  # (4, 4) T_cam0_lidar for KITTI-convention metrics, or None
@@ -42,22 +42,34 @@ class SequenceSource:
                     yield frame.stamp_ns, frame.xyz
 
 
-def is_bag(path: Path) -> bool:
-    return (path.is_dir() and (path / "metadata.yaml").exists()) or path.suffix in (".mcap", ".db3")
+def _not_an_input(path: Path) -> str:
+    from .bag import BAG_KINDS_TEXT
+
+    return (f"{path} is neither a bag ({BAG_KINDS_TEXT}) nor a KITTI sequence folder "
+            "(sequences/NN with velodyne/*.bin, or a folder of .bin scans)")
 
 
 def open_sequence(path: str | Path, topic: str | None = None) -> SequenceSource:
-    """Open a KITTI sequence folder (``sequences/NN`` or a flat folder of .bin scans) or a ROS 2 bag."""
+    """Open a KITTI sequence folder (``sequences/NN`` or a flat folder of .bin scans) or a bag.
+
+    Bags: a ROS 1 ``.bag`` file, a ROS 2 bag folder, or a single ``.mcap`` / ``.db3`` file (see
+    :func:`hd2reg_ros.data.bag.bag_format`). Raises FileNotFoundError for a missing path and ValueError for
+    anything else, naming what is accepted.
+    """
+    from .bag import is_bag
+
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such input: {path}")
     if is_bag(path):
         return _open_bag(path, topic)
+    if not path.is_dir():
+        raise ValueError(_not_an_input(path))
     from .kitti import KittiSequence
 
     seq = KittiSequence(path)
     if len(seq) == 0:
-        raise ValueError(f"{path}: neither a ROS 2 bag nor a KITTI sequence folder with .bin scans")
+        raise ValueError(_not_an_input(path))
     return SequenceSource(path, "kitti", len(seq), seq.poses_lidar, seq.Tr, _kitti=seq)
 
 

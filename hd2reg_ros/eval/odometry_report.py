@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -15,7 +14,8 @@ import numpy as np
 from ..geometry.se3 import invert
 from .odometry_metrics import absolute_trajectory_error, kitti_devkit_error, relative_pose_error, trajectory_lengths
 from .plots import plot_trajectory
-from .pose_files import write_kitti_poses, write_tum_poses
+from ..data.json_strict import dumps_strict
+from ..data.pose_files import write_kitti_poses, write_tum_poses
 
 DEVKIT_LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)
 SHORT_LENGTHS = (10, 20, 30, 40, 50, 60, 70, 80)
@@ -71,8 +71,7 @@ def write_odometry_outputs(out_dir: str | Path, stamps_ns: np.ndarray, poses_lid
                        length_m=float(trajectory_lengths(gt_poses_lidar)[-1]))
     else:
         metrics.update(drift_t_pct=None, drift_r_deg_per_100m=None, ate_m=None)
-    with open(out / "metrics.json", "w", encoding="utf-8") as f:
-        json.dump(metrics, f, indent=2, sort_keys=True)
+    (out / "metrics.json").write_text(dumps_strict(metrics, indent=2, sort_keys=True), encoding="utf-8")
     title = f"{metrics.get('backend', '')} drift {metrics['drift_t_pct']:.2f} %" if metrics.get("drift_t_pct") \
         is not None else str(metrics.get("backend", ""))
     plot_trajectory(out / "trajectory.png", poses_lidar, gt_poses_lidar, title=title)

@@ -108,7 +108,8 @@ def inlier_ratio(src_pts: np.ndarray, tgt_pts: np.ndarray, T_gt: np.ndarray, thr
 
 
 def feature_match_recall(inlier_ratios: np.ndarray, threshold: float = 0.05) -> float:
-    """FMR: fraction of pairs whose inlier ratio is > ``threshold``; NaN for no pairs.
+    """FMR, the 3DMatch benchmark's feature-match recall: fraction of *pairs* whose inlier ratio is > ``threshold``;
+    NaN for no pairs. (The loss's per-anchor diagnostic is :func:`hd2reg_ros.model.losses.correspondence_recall`.)
 
     ``inlier_ratios`` is (P,), one per pair. The benchmark averages per scene and then over scenes; call this per
     scene and average the results for that protocol.

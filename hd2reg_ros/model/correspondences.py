@@ -1,4 +1,5 @@
-"""Ground-truth correspondences and overlap labels for a training pair (reference B.1).
+"""Ground-truth correspondences and overlap labels for a training pair: source points within
+the positive radius of a target point after the ground-truth transform, as the released code computes them.
 
 The search runs in float64 on the CPU with scipy; the results come back as tensors on the device of the inputs,
 so the loss can call these functions on CUDA tensors without any device logic of its own.

@@ -1,6 +1,6 @@
 """The HD2Reg network: KPConv-FCN encoder, overlap attention, high-level decoder and the low-level branch.
 
-Outputs per layer-0 point of the stacked pair (hd2reg-reference.md A.4-A.7):
+Outputs per layer-0 point of the stacked pair (the head layout of the released HD2Reg code):
 - F^L ``f_low`` (N, 32) unit: low-level descriptor from [up(encoder block 4), encoder block 1] -> unary 3f -> 33
   (with norm and LeakyReLU, as the released code), channel 32 -> S^L ``s_low`` = sigmoid.
 - F^H ``f_high`` (N, 32) unit, O ``overlap`` = sigmoid(ch 32), S^H ``s_high`` = sigmoid(ch 33): the Predator decoder

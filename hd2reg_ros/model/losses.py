@@ -1,18 +1,22 @@
 """HD2Reg training losses: hierarchical circle losses, class-balanced overlap BCE, keypoint-ranking MSE.
 
-Reference: ``HD2Reg/lib/loss.py`` and ``lib/trainer.py`` (brief sections B.1-B.7) and the paper (Sec. III).
-Where the two disagree the default follows the paper's intent and an argument reproduces the code:
+Reference: the released HD2Reg code (``lib/loss.py``, ``lib/trainer.py``) and the paper (Sec. III). Where the two
+disagree the default follows the paper's intent and an argument reproduces the code:
 
 - ``reference_masking`` (default False). The paper's circle loss sums only over the positive set and the
   negative set. The code masks other pairs by zeroing their weight α, which turns the logit into 0 and adds
   exp(0) = 1 per masked pair to every log-sum-exp. This dilutes the positive term of a row with one positive
   among n pairs by log(n). True gives the code's numbers exactly.
-- ``DetectorSchedule.mode`` (default 'warmup'). The paper pre-trains for 20 epochs before adding the detector
-  loss. The code switches the detector loss on whenever the last validation recall is > 0.3.
+- ``loss.detector_policy`` of the training configuration (default 'warmup', see
+  :func:`hd2reg_ros.train.trainer.detector_weight`). The paper pre-trains before adding the detector loss; the
+  code switches it on whenever the last validation recall is > 0.3.
 - The ranking MSE is class-balanced, as in the code: every (low, high) label class gets weight
   2n/|class|. The paper's Eq. 10 is a plain mean; ``class_balanced=False`` gives it.
-- The paper's Eq. 5 weighs both descriptor losses 1.0; the code (and ``LossConfig.w_low``) uses 0.5 for the
+- The paper's Eq. 5 weighs both descriptor losses 1.0; the code (and the default ``loss.w_low``) uses 0.5 for the
   low-level one.
+
+Configuration: the user-facing schema is :class:`hd2reg_ros.config.LossSection` (one default per value);
+:class:`LossConfig` is its resolved form (every radius in metres), made in one place, :meth:`LossConfig.resolve`.
 
 Everything is device-agnostic: tensors stay on the device of the inputs. Only the kNN and radius searches run in
 scipy on the CPU, and their results are moved back.
@@ -29,6 +33,7 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from torch import nn
 
+from hd2reg_ros.config import LossSection
 from hd2reg_ros.model.correspondences import ground_truth_correspondences, overlap_labels
 
 # Logit given to pairs left out of a log-sum-exp. It is finite, so an all-excluded row gives a finite LSE
@@ -80,7 +85,7 @@ def circle_loss(anchor_feats: torch.Tensor, positive_feats: torch.Tensor, coords
                 pos_radius: float, neg_radius: float, pos_margin: float = 0.1, neg_margin: float = 1.4,
                 log_scale: float = 16.0, *, reference_masking: bool = False,
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """D3Feat/Predator circle loss over n sampled correspondences (HD2Reg's high-level loss, B.3/B.4).
+    """D3Feat/Predator circle loss over n sampled correspondences (HD2Reg's high-level loss).
 
     The descriptor distance is ``D_f = unit_feature_distance``. Pair (i, j) is a positive if
     ``coords_dist[i, j] < pos_radius`` and a negative if ``> neg_radius``. The weights are
@@ -100,7 +105,7 @@ def circle_loss(anchor_feats: torch.Tensor, positive_feats: torch.Tensor, coords
         neg_radius: negative (safe / global negative r_G^n) radius in metres.
         pos_margin: Δp (and the positive optimum).
         neg_margin: Δn (and the negative optimum).
-        log_scale: γ. The reference always uses 16; its YAML value is never read (B.7).
+        log_scale: γ. The reference always uses 16; the value in its YAML files is never read.
         reference_masking: True puts pairs that are neither positive (in the positive LSE) nor negative (in
             the negative LSE) into the LSE as exp(0), as the code does. False (paper) leaves them out.
 
@@ -147,7 +152,7 @@ def local_circle_loss(anchor_feats: torch.Tensor, partner_feats: torch.Tensor, r
                       ring_mask: torch.Tensor, pos_margin: float = 0.1, neg_margin: float = 1.4,
                       log_scale: float = 16.0, *, reference_masking: bool = False,
                       ) -> tuple[torch.Tensor, torch.Tensor]:
-    """HD2Reg's low-level circle loss for one direction (B.4): one positive, negatives from a local ring.
+    """HD2Reg's low-level circle loss for one direction: one positive, negatives from a local ring.
 
     d_p = ||f_a - f_partner|| and d_k = ||f_a - f_ring_k||, each plainly over the last dim as in the
     reference. For anchor i:
@@ -236,7 +241,7 @@ def local_ring_indices(anchor_xyz: torch.Tensor, other_xyz: torch.Tensor, *, inn
 
 
 def overlap_loss(pred: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Class-balanced BCE of the overlap scores (B.2).
+    """Class-balanced BCE of the overlap scores (as Predator's).
 
     With p the fraction of positive labels, positives get weight 1 - p and negatives weight p, and the loss
     is the mean of weight·BCE. The log is clamped at -100, as in ``nn.BCELoss``. With a single class present
@@ -283,7 +288,7 @@ def ranking_targets(low_labels: torch.Tensor, high_labels: torch.Tensor,
 def ranking_loss(s_low: torch.Tensor, s_high: torch.Tensor, low_labels: torch.Tensor,
                  high_labels: torch.Tensor, *, class_balanced: bool = True,
                  weight_numerator: float | None = None) -> dict[str, torch.Tensor]:
-    """Class-balanced MSE of both saliency heads against the ranking targets (B.4, paper Eq. 10).
+    """Class-balanced MSE of both saliency heads against the ranking targets (paper Eq. 10).
 
     The class of an anchor is its (m^L, m^H) pair, one of 4. Anchor i gets the weight
     w_i = W / |class(i)| with W = 2n, so mean(w·(t - s)²) is the sum of the per-class MSEs and every
@@ -317,11 +322,14 @@ def ranking_loss(s_low: torch.Tensor, s_high: torch.Tensor, low_labels: torch.Te
             "rank_high": (weights * (t_high - s_high) ** 2).mean()}
 
 
-def feature_match_recall(coords_dist: torch.Tensor, feats_dist: torch.Tensor, radius: float) -> torch.Tensor:
-    """Fraction of row anchors whose feature-NN among the columns lies within ``radius`` in 3D.
+def correspondence_recall(coords_dist: torch.Tensor, feats_dist: torch.Tensor, radius: float) -> torch.Tensor:
+    """Recall of the true correspondences by descriptor nearest-neighbour matching, per anchor (not per pair).
 
-    Only rows with at least one column within ``radius`` count. This is the reference's ``get_recall``: Predator
-    calls it with pos_radius, HD2Reg's ``high_feat_recall`` with a fixed 0.10 m.
+    The fraction of row anchors whose feature nearest neighbour among the columns lies within ``radius`` in 3D;
+    only rows with at least one column within ``radius`` (a true partner) count. This is the reference's
+    ``get_recall``: Predator calls it with pos_radius, HD2Reg's ``high_feat_recall`` with a fixed 0.10 m. It is not
+    the benchmark's feature-match recall (a fraction of pairs,
+    :func:`hd2reg_ros.eval.registration_metrics.feature_match_recall`).
 
     Args:
         coords_dist: (n, m) 3D distances.
@@ -339,9 +347,26 @@ def feature_match_recall(coords_dist: torch.Tensor, feats_dist: torch.Tensor, ra
     return (hit & has_pos).sum().to(coords_dist.dtype) / (has_pos.sum().to(coords_dist.dtype) + 1e-12)
 
 
-@dataclass
+# The presets: (voxel the values are given at, values in metres at that voxel and max_points). Radii scale with the
+# voxel; LossConfig.for_indoor / for_lidar document the sources.
+RADII = ("pos_radius", "local_neg_radius", "global_neg_radius", "overlap_radius")
+PRESETS: dict[str, tuple[float, dict[str, float]]] = {
+    "indoor": (0.025, dict(pos_radius=0.03, local_neg_radius=0.05, global_neg_radius=0.10, overlap_radius=0.0375,
+                           max_points=256)),
+    "lidar": (0.3, dict(pos_radius=0.21, local_neg_radius=0.45, global_neg_radius=0.75, overlap_radius=0.45,
+                        max_points=512)),
+}
+# LossConfig fields whose value (and default) comes from the user-facing LossSection.
+SECTION_FIELDS = (*RADII, "max_points", "w_low", "w_high", "w_overlap", "reference_masking")
+
+
+@dataclass(frozen=True)
 class LossConfig:
-    """Radii (metres) and weights of the HD2Reg loss.
+    """The resolved radii (metres) and weights of the HD2Reg loss.
+
+    Make it with :meth:`resolve` (from a :class:`~hd2reg_ros.config.LossSection`, the user-facing schema that owns
+    the defaults of the first nine fields) or with the presets :meth:`for_lidar` / :meth:`for_indoor`, which
+    resolve a section built from their keyword arguments. The remaining fields are the reference's constants.
 
     Attributes:
         pos_radius: r^p. It is both the correspondence filter (d < r^p before sampling) and the positive radius
@@ -350,14 +375,14 @@ class LossConfig:
         local_neg_radius: r_L^n, the inner bound of the local ring.
         overlap_radius: ground-truth correspondence / overlap-label radius.
         max_points: sampled correspondences per pair (n).
-        pos_margin, neg_margin, log_scale: circle-loss Δp, Δn, γ.
         w_low, w_high, w_overlap: weights of the low-level circle, high-level circle and overlap losses.
+        reference_masking: masked pairs enter the circle-loss LSEs as exp(0) (code) instead of being left out
+            (paper).
+        pos_margin, neg_margin, log_scale: circle-loss Δp, Δn, γ.
         ring_k: neighbours queried for the ring (the first is dropped).
         recall_radius: threshold of the ``recall_high`` diagnostic. None means ``global_neg_radius``, which
             for 3DMatch is the 0.10 m of HD2Reg's ``high_feat_recall`` (Predator's stricter one uses r^p, also
             reported as ``recall_high_pos``).
-        reference_masking: masked pairs enter the circle-loss LSEs as exp(0) (code) instead of being left out
-            (paper).
         rank_class_balanced: class-balanced ranking MSE (code) instead of the plain mean (paper).
         rank_weight_numerator: W of the class weights; None means 2n (the reference's 512 at n = 256).
     """
@@ -366,16 +391,16 @@ class LossConfig:
     global_neg_radius: float
     local_neg_radius: float
     overlap_radius: float
-    max_points: int = 512
+    max_points: int
+    w_low: float
+    w_high: float
+    w_overlap: float
+    reference_masking: bool
     pos_margin: float = 0.1
     neg_margin: float = 1.4
     log_scale: float = 16.0
-    w_low: float = 0.5
-    w_high: float = 1.0
-    w_overlap: float = 1.0
     ring_k: int = 33
     recall_radius: float | None = None
-    reference_masking: bool = False
     rank_class_balanced: bool = True
     rank_weight_numerator: float | None = None
 
@@ -397,16 +422,47 @@ class LossConfig:
         return self.global_neg_radius if self.recall_radius is None else self.recall_radius
 
     @classmethod
-    def for_indoor(cls, voxel: float = 0.025, **overrides: object) -> LossConfig:
-        """HD2Reg's 3DMatch values (B.4), scaled by ``voxel / 0.025``.
+    def resolve(cls, section: LossSection, preset: Literal["lidar", "indoor"] = "lidar", voxel: float | None = None,
+                **constants: object) -> LossConfig:
+        """The loss values of a training configuration: the one place they are derived.
 
-        At the default voxel: r^p 0.03, r_L^n 0.05, r_G^n 0.10, overlap 0.0375, 256 pairs.
+        Radii and ``max_points`` left at None in ``section`` take the preset's values, the radii scaled by
+        ``voxel`` / the preset's voxel; every other section value is taken as it is.
+
+        Args:
+            section: the ``loss`` section of a training configuration.
+            preset: the model's kind (``model.name``).
+            voxel: the model's layer-0 voxel (``model.first_voxel``); None = the preset's own voxel.
+            constants: values of the reference's constants (``pos_margin``, ``ring_k``, ...), for experiments.
         """
-        s = voxel / 0.025
-        values: dict[str, object] = dict(pos_radius=0.03 * s, local_neg_radius=0.05 * s,
-                                         global_neg_radius=0.10 * s, overlap_radius=0.0375 * s, max_points=256)
-        values.update(overrides)
-        return cls(**values)  # type: ignore[arg-type]
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        base_voxel, preset_values = PRESETS[preset]
+        scale = (base_voxel if voxel is None else float(voxel)) / base_voxel
+        values: dict[str, object] = {k: preset_values[k] * scale for k in RADII}
+        values["max_points"] = int(preset_values["max_points"])
+        for key in SECTION_FIELDS:
+            value = getattr(section, key)
+            if value is not None:
+                values[key] = value
+        unknown = set(constants) - {f for f in cls.__dataclass_fields__ if f not in SECTION_FIELDS}
+        if unknown:
+            raise TypeError(f"not constants of the loss (set them in the LossSection): {sorted(unknown)}")
+        return cls(**values, **constants)  # type: ignore[arg-type]
+
+    @classmethod
+    def _preset(cls, preset: Literal["lidar", "indoor"], voxel: float, overrides: dict[str, object]) -> LossConfig:
+        section = LossSection(**{k: v for k, v in overrides.items() if k in SECTION_FIELDS})
+        return cls.resolve(section, preset, voxel, **{k: v for k, v in overrides.items() if k not in SECTION_FIELDS})
+
+    @classmethod
+    def for_indoor(cls, voxel: float = 0.025, **overrides: object) -> LossConfig:
+        """HD2Reg's 3DMatch values, scaled by ``voxel / 0.025``; ``overrides`` are section values or constants.
+
+        At the default voxel: r^p 0.03, r_L^n 0.05, r_G^n 0.10, overlap 0.0375, 256 pairs (the released HD2Reg
+        3DMatch configuration).
+        """
+        return cls._preset("indoor", voxel, overrides)
 
     @classmethod
     def for_lidar(cls, voxel: float = 0.3, **overrides: object) -> LossConfig:
@@ -422,15 +478,11 @@ class LossConfig:
           (0.05 > 0.0375). On a 0.3 m-voxelised surface the 0.45-0.75 m annulus holds about 12 points, and the
           33-NN reach about 1 m, so the ring is not truncated by k. Going higher (0.6 m) would leave about 7.
         """
-        s = voxel / 0.3
-        values: dict[str, object] = dict(pos_radius=0.21 * s, local_neg_radius=0.45 * s,
-                                         global_neg_radius=0.75 * s, overlap_radius=0.45 * s, max_points=512)
-        values.update(overrides)
-        return cls(**values)  # type: ignore[arg-type]
+        return cls._preset("lidar", voxel, overrides)
 
 
 class HD2RegLoss(nn.Module):
-    """The full HD2Reg objective for one stacked pair (B.4-B.5).
+    """The full HD2Reg objective for one stacked pair.
 
     ``total = w_low·L_low + w_high·L_high + w_overlap·L_o + detector_weight·(L_rank,low + L_rank,high)``.
     """
@@ -469,8 +521,8 @@ class HD2RegLoss(nn.Module):
 
         ``src_xyz``/``tgt_xyz`` are the finest-layer points the outputs belong to. ``T_tgt_src`` must be the
         ground truth for exactly those coordinates: with KITTI-style augmentation that moves a cloud without
-        updating the GT, pass the un-augmented clouds here (the HD2Reg trainer's use of the augmented ones is
-        a bug, B.6).
+        updating the GT, pass the un-augmented clouds here (the released HD2Reg KITTI trainer passes the augmented
+        ones, which do not fit its ground truth).
 
         Args:
             src_xyz: (N, 3) source points, source frame.
@@ -478,16 +530,16 @@ class HD2RegLoss(nn.Module):
             T_tgt_src: (4, 4) ground truth (tensor or array).
             outputs: network outputs for the stacked ``[src; tgt]`` points: 'f_low' (N+M, C) and 'f_high'
                 (N+M, C) unit descriptors; 's_low', 's_high', 'overlap' (N+M,) probabilities.
-            detector_weight: w_sal (see ``DetectorSchedule``).
+            detector_weight: w_sal (see :func:`hd2reg_ros.train.trainer.detector_weight`).
             generator: RNG of the correspondence sampling (deterministic for a seeded generator).
             correspondences: optional precomputed (C, 2) ground truth at ``overlap_radius``. It is computed
                 here when None.
 
         Returns:
             Dict of 0-d tensors: 'circle_low', 'circle_high', 'overlap', 'rank_low', 'rank_high', 'total'
-            (differentiable), and the detached diagnostics 'recall_high' (feature-NN recall of the src anchors at
-            ``effective_recall_radius``), 'recall_high_pos' (the same at pos_radius, Predator's
-            definition), 'recall_low' (fraction of true low-level labels, HD2Reg's ``low_feat_recall``),
+            (differentiable), and the detached diagnostics 'recall_high' (:func:`correspondence_recall` of the
+            F^H nearest neighbours at ``effective_recall_radius``), 'recall_high_pos' (the same at pos_radius,
+            Predator's definition), 'recall_low' (fraction of true low-level labels, HD2Reg's ``low_feat_recall``),
             'matchable_high' (fraction of true high-level labels), 'n_correspondences' (ground-truth pairs at
             the overlap radius) and 'n_anchors' (sampled pairs n).
         """
@@ -536,8 +588,8 @@ class HD2RegLoss(nn.Module):
 
         with torch.no_grad():
             feats_dist = unit_feature_distance(fh_src, fh_tgt)
-            recall = feature_match_recall(coords_dist, feats_dist, cfg.effective_recall_radius)
-            recall_pos = feature_match_recall(coords_dist, feats_dist, cfg.pos_radius)
+            recall = correspondence_recall(coords_dist, feats_dist, cfg.effective_recall_radius)
+            recall_pos = correspondence_recall(coords_dist, feats_dist, cfg.pos_radius)
             device = src_xyz.device
             diagnostics = {
                 "recall_high": recall,
@@ -549,41 +601,3 @@ class HD2RegLoss(nn.Module):
             }
         return {"circle_low": loss_low, "circle_high": loss_high, "overlap": loss_overlap,
                 "rank_low": rank["rank_low"], "rank_high": rank["rank_high"], "total": total, **diagnostics}
-
-
-@dataclass
-class DetectorSchedule:
-    """When the detector (ranking) loss is on: the weight w_sal of ``HD2RegLoss.forward``.
-
-    Attributes:
-        mode: 'warmup' (paper): 0 for the first ``warmup_epochs`` epochs, then 1. 'recall' (code): 1 iff the
-            last validation ``recall_high`` is > ``recall_threshold``. It can switch back off, and it is 0
-            before the first validation.
-        warmup_epochs: the paper pre-trains for 20 epochs.
-        recall_threshold: the code's 0.3. Note that the code's recall uses a 0.10 m threshold, which is loose
-            (``LossConfig.effective_recall_radius``).
-    """
-
-    mode: Literal["warmup", "recall"] = "warmup"
-    warmup_epochs: int = 20
-    recall_threshold: float = 0.3
-
-    def __post_init__(self) -> None:
-        if self.mode not in ("warmup", "recall"):
-            raise ValueError(f"mode must be 'warmup' or 'recall', got {self.mode!r}")
-        if self.warmup_epochs < 0:
-            raise ValueError(f"warmup_epochs must be >= 0, got {self.warmup_epochs}")
-
-    def weight(self, epoch: int, last_val_recall: float | None = None) -> float:
-        """The detector-loss weight for ``epoch``.
-
-        Args:
-            epoch: 0-based index of the epoch about to be trained.
-            last_val_recall: the validation recall measured after the previous epoch (None before any).
-
-        Returns:
-            0.0 or 1.0.
-        """
-        if self.mode == "warmup":
-            return 1.0 if epoch >= self.warmup_epochs else 0.0
-        return 1.0 if last_val_recall is not None and last_val_recall > self.recall_threshold else 0.0

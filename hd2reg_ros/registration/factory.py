@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import zipfile
+from pathlib import Path
+
 from ..config import Config
 
 
@@ -17,3 +20,22 @@ def make_registrar(config: Config):
 
         return HD2RegRegistrar(config)
     raise ValueError(f"unknown registration backend {backend!r}")
+
+
+def registrar_config_problem(config: Config, changed: set[str] | frozenset[str] = frozenset()) -> str:
+    """What the schema cannot check about the keys in ``changed``, cheaply (no model loading): the checkpoint is
+    an existing torch archive and the device exists. '' when fine; else a one-line reason."""
+    if "hd2reg.checkpoint" in changed and config.hd2reg.checkpoint:
+        path = Path(config.hd2reg.checkpoint)
+        if not path.is_file():
+            return f"hd2reg.checkpoint: no file at {path}"
+        if not zipfile.is_zipfile(path):
+            return f"hd2reg.checkpoint: {path} is not a checkpoint (not a torch zip archive)"
+    if "hd2reg.device" in changed and config.registration.backend == "hd2reg":
+        from ..model.device import resolve_device
+
+        try:
+            resolve_device(config.hd2reg.device)
+        except ValueError as e:
+            return f"hd2reg.device: {e}"
+    return ""

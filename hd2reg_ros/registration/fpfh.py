@@ -41,8 +41,7 @@ class FpfhRegistrar:
     name = "fpfh"
 
     def __init__(self, config: Config | None = None):
-        self.config = config or Config()
-        self._min_points = self.config.preprocess.min_points
+        self.config = config or Config()  # read per call: a runtime change of the config applies at once
 
     def prepare(self, xyz: np.ndarray) -> FpfhFrame:
         """xyz: (N, 3) float64 cleaned cloud, sensor frame."""
@@ -60,9 +59,10 @@ class FpfhRegistrar:
     def register(self, source_xyz: np.ndarray, target_xyz: np.ndarray,
                  initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """source_xyz, target_xyz: (N, 3) float64. Returns T_target_source."""
+        min_points = self.config.preprocess.min_points
         for name, xyz in (("source", source_xyz), ("target", target_xyz)):
-            if len(xyz) < self._min_points:
-                return RegistrationResult.failure(f"too few {name} points ({len(xyz)} < {self._min_points})")
+            if len(xyz) < min_points:
+                return RegistrationResult.failure(f"too few {name} points ({len(xyz)} < {min_points})")
         return self.register_prepared(self.prepare(source_xyz), self.prepare(target_xyz), initial_guess)
 
     def register_prepared(self, source: FpfhFrame, target: FpfhFrame,

@@ -4,7 +4,7 @@ Keypoints are sampled with probability proportional to a score (O * S^H at infer
 neighbour (optionally mutual), and a rigid transform is found by correspondence RANSAC, seeded per call so the
 result depends on the inputs only. Two interchangeable RANSACs: Open3D's (C++, one hypothesis at a time, with its
 edge-length and distance checkers) and :func:`numpy_ransac`, which scores batches of hypotheses with one array
-operation each; ``scripts/bench_ransac.py`` measures both on the same matches.
+operation each; ``scripts/bench_registration.py --sweep`` measures both on the same held-out pairs.
 """
 
 from __future__ import annotations

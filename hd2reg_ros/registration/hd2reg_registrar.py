@@ -3,10 +3,15 @@
 ``HD2RegRegistrar(config).register(source, target) -> RegistrationResult`` with per-stage counts and timings.
 The stages after the network are exposed as ``register_features`` so they can be tested with oracle descriptors
 (no trained model needed) and reused with any descriptor source.
+
+HD2Reg is global: an initial guess (the odometry's motion prior) never steers the matching. With
+``hd2reg.refine: gicp`` and a guess given, a result that departs from the guess is cross-checked: GICP also runs
+from the guess and the better-supported of the two (overlap fraction, then RMSE) is kept.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +22,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from ..config import Config
-from ..geometry.se3 import transform_points
+from ..geometry.se3 import invert, rotation_angle_deg, transform_points
 from ..geometry.subsample import grid_subsample
 from .degeneracy import degeneracy_reason, point_to_plane_information
 from .global_match import descriptor_matches, global_ransac, sample_by_score
@@ -82,6 +87,19 @@ class HD2RegRegistrar:
         return 2.0 * self.model_config.first_voxel
 
     @property
+    def workers(self) -> int:
+        """``registration.threads`` as the thread count of scipy / small_gicp (-1 = every core)."""
+        return self.config.registration.threads or -1
+
+    def _apply_torch_threads(self) -> None:
+        # torch's pool is process-wide: follow the configured count (read per call, so a runtime change applies).
+        import torch
+
+        threads = self.config.registration.threads
+        if threads and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+    @property
     def min_points(self) -> int:
         """Voxelised points a cloud needs before registration is attempted."""
         return max(self.config.hd2reg.min_coarse_inliers * 4, 50)
@@ -97,9 +115,10 @@ class HD2RegRegistrar:
         frame = HD2RegFrame(points, (time.perf_counter() - t0) * 1e3)
         if self.model is not None and self.model.encoder_is_per_cloud and len(points) >= self.min_points:
             mc = self.model_config
+            self._apply_torch_threads()
             t1 = time.perf_counter()
             frame.pyramid = build_cloud_pyramid(points, mc.num_layers, mc.first_voxel, mc.conv_radius,
-                                                mc.neighbor_limits).to(self.device)
+                                                mc.neighbor_limits, self.workers).to(self.device)
             t2 = time.perf_counter()
             with torch.no_grad():
                 frame.encoding = self.model.encode(frame.pyramid)
@@ -120,6 +139,7 @@ class HD2RegRegistrar:
         if self.model is None:
             raise ValueError("this registrar was built for matching only (no network)")
         mc = self.model_config
+        self._apply_torch_threads()
         t0 = time.perf_counter()
         with torch.no_grad():
             if source.encoding is not None and target.encoding is not None:
@@ -128,7 +148,7 @@ class HD2RegRegistrar:
                 timings = {"network": (time.perf_counter() - t0) * 1e3}
             else:
                 pyramid = build_pyramid(source.points, target.points, mc.num_layers, mc.first_voxel,
-                                        mc.conv_radius, mc.neighbor_limits)
+                                        mc.conv_radius, mc.neighbor_limits, self.workers)
                 t1 = time.perf_counter()
                 out = self.model(pyramid.to(self.device))
                 timings = {"pyramid": (t1 - t0) * 1e3, "network": (time.perf_counter() - t1) * 1e3}
@@ -143,7 +163,8 @@ class HD2RegRegistrar:
 
     def register_prepared(self, source: HD2RegFrame, target: HD2RegFrame,
                           initial_guess: np.ndarray | None = None) -> RegistrationResult:
-        """The prior is not used for matching (HD2Reg is global); the odometry only validates against it."""
+        """source, target: prepared frames. ``initial_guess`` (T_target_source, e.g. the motion prior) only
+        cross-checks a result that departs from it (module docstring); it never steers the matching."""
         # Each frame's own preparation (voxelise, pyramid, encoder) is reported in full, also when odometry did
         # it one call earlier for the previous pair.
         timings = {"prepare": source.prepare_ms + target.prepare_ms}
@@ -159,18 +180,20 @@ class HD2RegRegistrar:
         timings.update({k: timings.get(k, 0.0) + v for k, v in t_net.items()})
         if target.normals is None:
             target.normals = _normals(target.points, radius=3.0 * self.model_config.first_voxel)
-        result = self.register_features(source.points, target.points, fs, ft, target_normals=target.normals)
+        result = self.register_features(source.points, target.points, fs, ft, target_normals=target.normals,
+                                        initial_guess=initial_guess)
         result.timings_ms = {**timings, **result.timings_ms}
         return result
 
     # -- matching (no network) ------------------------------------------------------------------------------------
     def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict,
-                          target_normals: np.ndarray | None = None) -> RegistrationResult:
+                          target_normals: np.ndarray | None = None,
+                          initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """Global-to-local matching given per-point outputs.
 
         src (N, 3), tgt (M, 3) float64; fs/ft: dicts with f_low (·, C), f_high (·, C) unit descriptors and
         s_low, s_high, overlap (·,) in [0, 1]; target_normals (M, 3) for the degeneracy check (estimated when
-        None).
+        None); initial_guess (4, 4) T_target_source for the cross-check of the module docstring.
         """
         c = self.config.hd2reg
         rng = np.random.default_rng(self.config.registration.seed)
@@ -207,9 +230,16 @@ class HD2RegRegistrar:
         counts.update(fine_matches=len(fine_pairs), fine_pairs_used=len(local.pairs),
                       fine_fallback=int(local.used_fallback))
 
+        tree = cKDTree(tgt)
         if c.refine == "gicp":
             t0 = time.perf_counter()
             T = self._gicp(src, tgt, T)
+            counts["from_initial_guess"] = 0
+            if initial_guess is not None and self._departs(T, initial_guess):
+                T_prior = self._gicp(src, tgt, np.asarray(initial_guess, dtype=np.float64))
+                if self._support(tree, src, T_prior) > self._support(tree, src, T):
+                    T = T_prior
+                    counts["from_initial_guess"] = 1
             timings["refine"] = (time.perf_counter() - t0) * 1e3
 
         # Geometry check on the scene overlap (every source point with a target point within two voxels after
@@ -217,7 +247,7 @@ class HD2RegRegistrar:
         # free directions, whatever the descriptors say, while fine pairs clustered on a few surfaces of a
         # well-constrained scene do not (test_matches_on_one_plane_of_a_constrained_scene_are_not_degenerate).
         warped = transform_points(T, src)
-        dist, nn = cKDTree(tgt).query(warped, distance_upper_bound=self.overlap_gate)
+        dist, nn = tree.query(warped, distance_upper_bound=self.overlap_gate, workers=self.workers)
         overlap = np.isfinite(dist)
         counts["overlap_points"] = int(overlap.sum())
         if target_normals is None:
@@ -233,11 +263,27 @@ class HD2RegRegistrar:
         return RegistrationResult(T_target_source=T, success=True,
                                   reason=local.reason if local.used_fallback else "", **kwargs)
 
+    def _departs(self, T: np.ndarray, guess: np.ndarray) -> bool:
+        """Whether T and the guess differ by more than the fine gate or 1 deg (GICP from both would then not
+        meet in one basin)."""
+        delta = invert(np.asarray(guess, dtype=np.float64)) @ T
+        return bool(np.linalg.norm(delta[:3, 3]) > self.config.hd2reg.fine_gate
+                    or rotation_angle_deg(delta[:3, :3]) > 1.0)
+
+    def _support(self, tree: cKDTree, src: np.ndarray, T: np.ndarray) -> tuple[float, float]:
+        """(fraction of source points within the overlap gate, -RMSE of those): larger is better supported."""
+        dist, _ = tree.query(transform_points(T, src), distance_upper_bound=self.overlap_gate, workers=self.workers)
+        inside = np.isfinite(dist)
+        if not inside.any():
+            return 0.0, float("-inf")
+        return round(float(inside.mean()), 3), -float(np.sqrt(np.mean(dist[inside] ** 2)))
+
     def _gicp(self, src: np.ndarray, tgt: np.ndarray, T0: np.ndarray) -> np.ndarray:
         import small_gicp
 
         voxel = self.model_config.first_voxel
+        threads = self.config.registration.threads or (os.cpu_count() or 1)
         result = small_gicp.align(tgt, src, init_T_target_source=T0, registration_type="GICP",
                                   downsampling_resolution=voxel, max_correspondence_distance=2.0 * voxel,
-                                  num_threads=2)
+                                  num_threads=threads)
         return np.asarray(result.T_target_source) if result.converged else T0

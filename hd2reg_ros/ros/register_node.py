@@ -15,8 +15,17 @@ Frames and stamps:
   cloud's frame, child = the source cloud's frame (``_source`` appended when both are equal), stamp = source stamp.
 - Outputs carry the input cloud's header stamp, never ``now()``.
 - ``/diagnostics`` once per ``node.diagnostics_period_sec``: input rate, processing time, queue depth, drops,
-  rejects by reason, resets, last error. ``~/reset`` (std_srvs/Trigger) answers at once, also during inference:
-  the worker restarts the odometry before its next frame.
+  rejects by reason, resets, parameter updates and registrar rebuilds, last error. ``~/reset`` (std_srvs/Trigger)
+  answers at once, also during inference: the worker restarts the odometry before its next frame.
+
+Parameters at run time (``ros2 param set``): ``node.*`` and ``registration.backend`` are read-only (they shape the
+node: topics, QoS, queues, frames, timers, the backend) and are refused by rclpy ("Trying to set a read-only
+parameter"). Every other key applies from the next frame: the parameter callback only validates (schema, bounds,
+that ``hd2reg.checkpoint`` is a file, that ``hd2reg.device`` exists) and hands the new configuration to the
+worker, which swaps it in between frames and rebuilds what depends on it (see ``_apply_pending``): a new
+checkpoint or device loads a new registrar and restarts the odometry; an FPFH preparation key
+(``RESTART_KEYS``) restarts the odometry, since the anchor frame's features were computed with the old value;
+``registration.seed`` re-seeds the odometry's cleaning; the rest are read per frame.
 """
 
 from __future__ import annotations
@@ -46,7 +55,7 @@ from ..config import Config, bounds, describe, flatten
 from ..data.pointcloud2 import PointCloud2Error, decode_msg
 from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
 from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep
-from ..registration.factory import make_registrar
+from ..registration.factory import make_registrar, registrar_config_problem
 from ..registration.preprocess import clean_cloud
 from .sync import ApproximateTimeSync
 
@@ -55,8 +64,15 @@ try:  # tf2_msgs has no wheel here; broadcast TF only where a ROS install provid
 except ImportError:  # pragma: no cover - depends on the environment
     TFMessage = None
 
-# Parameters that change the pipeline's structure: read once at start-up.
+# Parameters that change the pipeline's structure: read once at start-up, refused at run time.
 READ_ONLY_PREFIXES = ("node.", "registration.backend")
+READ_ONLY_NOTE = " [read-only: read once at start-up; restart the node to change it]"
+# The registrar is built from these (the model is loaded once): a change rebuilds it in the worker.
+REBUILD_KEYS = ("hd2reg.checkpoint", "hd2reg.device")
+# Keys of a backend's per-frame preparation: the odometry's anchor frame was prepared with the old value, so a
+# change restarts the odometry (the next frame becomes the new origin) rather than mix two preparations.
+RESTART_KEYS = {"fpfh": ("fpfh.voxel_size", "fpfh.normal_radius", "fpfh.feature_radius", "fpfh.icp_voxel_size"),
+                "hd2reg": ()}
 
 
 @dataclass
@@ -104,9 +120,10 @@ class RegisterNode(Node):
         self._declare_parameters()
         self.config = self._read_config()
         nc = self.config.node
-        self.odometry = Odometry(make_registrar(self.config), self.config)
+        self.odometry = self._new_odometry(make_registrar(self.config), self.config)
         self.T_base_lidar = transform_from_pose(nc.extrinsic_base_lidar[:3], nc.extrinsic_base_lidar[3:])
-        self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0, "resets": 0}
+        self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0, "skipped": 0, "resets": 0,
+                         "parameter_updates": 0, "registrar_rebuilds": 0, "rebuild_failures": 0}
         self.reject_reasons: dict[str, int] = {}
         self.last_error = ""
         self._processing_ms: list[float] = []
@@ -117,6 +134,12 @@ class RegisterNode(Node):
         self._queue: queue.Queue[_Frame] = queue.Queue(maxsize=nc.queue_size)
         self._stop = threading.Event()
         self._prev: tuple[int, np.ndarray] | None = None  # (stamp_ns, T_odom_base)
+        self._frames_since_restart = 0  # odometry.step: every K-th frame is registered
+        # Parameter changes: the callback (executor thread) stores the validated configuration here, the worker
+        # swaps it in between frames. _failed_model remembers a (checkpoint, device) that did not load.
+        self._pending_lock = threading.Lock()
+        self._pending: Config | None = None
+        self._failed_model: tuple[str, str] | None = None
 
         reliability = ReliabilityPolicy.RELIABLE if nc.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nc.qos_depth, reliability=reliability,
@@ -147,7 +170,8 @@ class RegisterNode(Node):
         defaults, docs, limits = flatten(Config()), describe(), bounds()
         for name, value in defaults.items():
             read_only = name.startswith(READ_ONLY_PREFIXES)
-            descriptor = ParameterDescriptor(description=docs[name], read_only=read_only)
+            descriptor = ParameterDescriptor(description=docs[name] + (READ_ONLY_NOTE if read_only else ""),
+                                             read_only=read_only)
             if name in limits and isinstance(value, (int, float)) and not isinstance(value, bool):
                 lo, hi = limits[name]
                 if isinstance(value, int):
@@ -172,17 +196,36 @@ class RegisterNode(Node):
         return Config().with_overrides({k: (list(v) if isinstance(v, (tuple, np.ndarray)) else v)
                                         for k, v in flat.items()})
 
+    @staticmethod
+    def _new_odometry(registrar, config: Config) -> Odometry:
+        # bridge_sparse=False: a cloud with too few usable points is rejected (counted, no output), not bridged by
+        # the prior; the odometry cleans each cloud once and reports it.
+        return Odometry(registrar, config, bridge_sparse=False)
+
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        changes = {p.name: p.value for p in params}
+        """Executor thread: validate only (fast, no model loading); the worker applies before its next frame.
+
+        Read-only keys never get here: rclpy refuses them from their descriptor."""
+        schema = flatten(Config())
+        changes = {p.name: p.value for p in params if p.name in schema}  # not rclpy's own (use_sim_time)
+        if not changes:
+            return SetParametersResult(successful=True)
         try:
             new = self._read_config(changes)
         except (ValueError, KeyError) as e:
             return SetParametersResult(successful=False, reason=str(e))
-        # Registration, preprocessing and odometry knobs are plain values read per frame: swap the config in.
-        self.config = new
-        self.odometry.config = new
-        self.odometry.registrar.config = new
+        reason = self._runtime_check(new, changes)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+        with self._pending_lock:
+            self._pending = new
         return SetParametersResult(successful=True)
+
+    @staticmethod
+    def _runtime_check(new: Config, changes: dict) -> str:
+        """What the schema cannot see (checkpoint file, device); the full load runs in the worker, which keeps
+        the previous model when it fails."""
+        return registrar_config_problem(new, set(changes))
 
     # --- input side (executor thread) ---------------------------------------------------------------------------
     def _reject(self, reason: str) -> None:
@@ -249,11 +292,15 @@ class RegisterNode(Node):
         rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
         ms = self._processing_ms[-20:]
         level = DiagnosticStatus.OK
-        if self.counters["rejected"] or self.counters["dropped"]:
+        if self.counters["rejected"] or self.counters["dropped"] or self.counters["rebuild_failures"]:
             level = DiagnosticStatus.WARN
         if self.last_error.startswith("odometry lost"):
             level = DiagnosticStatus.ERROR
-        values = {"mode": self.config.node.mode, "input_rate_hz": f"{rate:.2f}",
+        config = self.config
+        values = {"mode": config.node.mode, "backend": config.registration.backend,
+                  **({"checkpoint": config.hd2reg.checkpoint or "<shipped>"}
+                     if config.registration.backend == "hd2reg" else {}),
+                  "seed": str(config.registration.seed), "input_rate_hz": f"{rate:.2f}",
                   "processing_ms": f"{(sum(ms) / len(ms)) if ms else 0.0:.1f}",
                   "queue_depth": str(self._queue.qsize()), "last_error": self.last_error,
                   **{k: str(v) for k, v in self.counters.items()},
@@ -269,10 +316,12 @@ class RegisterNode(Node):
     # --- worker thread ----------------------------------------------------------------------------------------
     def _work(self) -> None:
         while not self._stop.is_set():
+            self._apply_pending_safely()  # also while idle, so a rebuild does not wait for the next cloud
             try:
                 job = self._queue.get(timeout=0.1)
             except queue.Empty:
                 continue
+            self._apply_pending_safely()
             t0 = time.perf_counter()
             try:
                 if isinstance(job, tuple):
@@ -284,9 +333,71 @@ class RegisterNode(Node):
             self.counters["processed"] += 1
             self._processing_ms = (self._processing_ms + [(time.perf_counter() - t0) * 1e3])[-50:]
 
+    def _apply_pending_safely(self) -> None:
+        try:
+            self._apply_pending()
+        except Exception as e:  # a bug must not kill the worker: the previous configuration stays in use
+            self.last_error = f"parameter update failed ({type(e).__name__}: {e})"
+            self.get_logger().error(self.last_error)
+
+    def _apply_pending(self) -> None:
+        """Worker thread, between frames: swap in the configuration the parameter callback accepted and rebuild
+        what depends on the keys that changed."""
+        with self._pending_lock:
+            new, self._pending = self._pending, None
+        if new is None:
+            return
+        old_flat, new_flat = flatten(self.config), flatten(new)
+        changed = [k for k in new_flat if new_flat[k] != old_flat[k]]
+        if not changed:
+            return
+        backend = new.registration.backend
+        log = self.get_logger()
+        restart = ""
+        model = (new.hd2reg.checkpoint, new.hd2reg.device)
+        if backend == "hd2reg" and any(k in changed for k in REBUILD_KEYS) and model != self._failed_model:
+            t0 = time.perf_counter()
+            try:
+                registrar = make_registrar(new)
+            except Exception as e:  # keep the model that works; the parameter says what was asked for
+                self._failed_model = model
+                self.last_error = (f"registrar rebuild failed, still running checkpoint "
+                                   f"{self.config.hd2reg.checkpoint or '<shipped>'} on {self.config.hd2reg.device} "
+                                   f"({type(e).__name__}: {e})")
+                log.error(self.last_error)
+                self.counters["rebuild_failures"] += 1
+            else:
+                self._failed_model = None
+                self.odometry = self._new_odometry(registrar, new)
+                restart = "registrar rebuilt"
+                log.info(f"registrar rebuilt in {(time.perf_counter() - t0) * 1e3:.0f} ms: checkpoint "
+                         f"{new.hd2reg.checkpoint or '<shipped>'} on {registrar.device}")
+        if self._failed_model is not None and self._failed_model == model:
+            # Still asking for the model that failed: keep the active one in the configuration the worker uses.
+            new = new.with_overrides({k: old_flat[k] for k in REBUILD_KEYS})
+            new_flat = flatten(new)
+            changed = [k for k in changed if new_flat[k] != old_flat[k]]
+            if not changed:
+                return
+        if not restart and any(k in changed for k in RESTART_KEYS[backend]):
+            restart = "FPFH preparation changed"
+        self.config = new
+        self.odometry.config = new
+        self.odometry.registrar.config = new
+        if "registration.seed" in changed and not restart:
+            self.odometry.reseed(new.registration.seed)  # from the next frame, without restarting the trajectory
+        log.info("parameters applied from the next frame: " + ", ".join(f"{k}={new_flat[k]!r}" for k in changed))
+        if restart and new.node.mode == "consecutive":  # pair mode keeps no state across pairs
+            self._restart(restart)
+        # Counters last, so whoever reads them (diagnostics, tests) sees the update complete.
+        if restart == "registrar rebuilt":
+            self.counters["registrar_rebuilds"] += 1
+        self.counters["parameter_updates"] += 1
+
     def _restart(self, why: str) -> None:
         self.odometry.reset()
         self._prev = None
+        self._frames_since_restart = 0
         self.counters["resets"] += 1
         self.reject_reasons[why] = self.reject_reasons.get(why, 0) + 1
         self.get_logger().warning(f"odometry restarted: {why}")
@@ -301,12 +412,15 @@ class RegisterNode(Node):
                 frame.stamp_ns - self._last_stamp > self.config.node.max_frame_gap_sec * 1e9:
             self._restart("gap beyond max_frame_gap_sec")
         self._last_stamp = frame.stamp_ns
-        # A cloud with too few usable points is rejected here, not bridged by the odometry's prior: the node only
-        # publishes poses that some measurement supports.
-        n_usable = clean_cloud(frame.xyz, self.config.preprocess).n_points
-        if n_usable < self.config.preprocess.min_points:
-            self._reject(f"too few points ({n_usable})")
+        # odometry.step K: register every K-th frame (counted from the last restart, which takes the first).
+        k = self._frames_since_restart
+        self._frames_since_restart += 1
+        if k % self.config.odometry.step:
+            self.counters["skipped"] += 1
             return
+        # The odometry cleans the cloud (once) and, built with bridge_sparse=False, rejects a cloud with too few
+        # usable points ("too few points (N)") instead of bridging it: the node only publishes poses that some
+        # measurement supports.
         step = self.odometry.add(frame.stamp_ns, frame.xyz)
         if step.status == REJECTED:
             self._reject(step.reason)

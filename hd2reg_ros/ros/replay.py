@@ -1,10 +1,14 @@
 """``hd2reg replay BAG``: play a bag's clouds over DDS into a running ``register_node`` and record its odometry.
 
-Clouds go out as the bag's raw CDR bytes (``Publisher.publish(bytes)``), never re-serialised. ``--as-fast-as-
-processed`` publishes the next cloud when the node has answered the previous one (or after ``--frame-timeout``, the
-frame then counts as unanswered); ``--rate R`` keeps the bag's timing scaled by R. What the node publishes is
-written in the same files as ``hd2reg odometry`` (poses, metrics.json with the bag's ground truth, trajectory.png).
-``--spawn-node`` starts the node itself (offline mode, reliable QoS, poses of the LiDAR frame).
+Clouds go out as ROS 2 CDR bytes (``Publisher.publish(bytes)``): a ROS 2 bag's bytes as stored, never
+re-serialised; a ROS 1 bag's clouds re-serialised once as CDR (:func:`hd2reg_ros.data.bag.iter_raw`). Each
+cloud's header stamp is read from its first 12 CDR bytes, not by decoding the points, and the bag is streamed,
+not held in memory. ``--as-fast-as-processed`` publishes the next cloud when the node has answered the previous
+one (or after ``--frame-timeout``, the frame then counts as unanswered); ``--rate R`` keeps the bag's timing
+scaled by R. What the node publishes is written in the same files as ``hd2reg odometry`` (poses, metrics.json
+with the bag's ground truth, trajectory.png). ``--spawn-node`` starts the node itself (offline mode, reliable
+QoS, poses of the LiDAR frame) with its output in ``OUT/register_node.log`` (a file, so a long replay can never
+fill a pipe and stall the node).
 """
 
 from __future__ import annotations
@@ -19,7 +23,12 @@ from pathlib import Path
 import numpy as np
 
 
-def _start_node(params_file: str | None, backend: str, checkpoint: str | None, topic: str) -> subprocess.Popen:
+NODE_LOG = "register_node.log"
+
+
+def _start_node(params_file: str | None, backend: str, checkpoint: str | None, topic: str,
+                log_path: Path) -> subprocess.Popen:
+    """Start register_node with stdout and stderr written to ``log_path`` (the parent keeps no pipe)."""
     exe = Path(sys.executable).parent / "register_node"
     args = [str(exe), "--ros-args"]
     if params_file:
@@ -28,7 +37,27 @@ def _start_node(params_file: str | None, backend: str, checkpoint: str | None, t
              "-p", f"node.input_topic:={topic}", "-p", f"registration.backend:={backend}"]
     if checkpoint:
         args += ["-p", f"hd2reg.checkpoint:={checkpoint}"]
-    return subprocess.Popen(args, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with open(log_path, "wb") as log:  # the child keeps its own descriptor; ours closes right after the fork
+        return subprocess.Popen(args, env=dict(os.environ), stdin=subprocess.DEVNULL, stdout=log,
+                                stderr=subprocess.STDOUT)
+
+
+def _log_tail(log_path: Path, lines: int = 20) -> str:
+    try:
+        return "\n".join(log_path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+def _stop_node(node_proc: subprocess.Popen) -> None:
+    if node_proc.poll() is not None:
+        return
+    node_proc.send_signal(signal.SIGINT)
+    try:
+        node_proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        node_proc.kill()
+        node_proc.wait()
 
 
 def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_topic: str = "points",
@@ -41,20 +70,25 @@ def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_t
     from sensor_msgs.msg import PointCloud2
     from tqdm import tqdm
 
-    from ..data.bag import iter_raw
+    from ..data.bag import cdr_header_stamp_ns, iter_raw
     from ..data.sequence_source import open_sequence
     from ..eval.odometry_report import format_metrics_table, write_odometry_outputs
     from ..geometry.se3 import invert, transform_from_pose
 
     source = open_sequence(bag, topic)
-    stamps = [s for s, _ in source.frames()]
-    raw = [data for _, data, _ in iter_raw(bag, source.topic)]
-    node_proc = _start_node(params_file, backend, checkpoint, node_topic) if spawn_node else None
-    rclpy.init()
+    if source.kind != "bag":
+        raise ValueError(f"{bag}: replay needs a bag (ROS 1 .bag, ROS 2 folder, .mcap or .db3), not a KITTI folder")
+    messages = iter_raw(bag, source.topic)  # checked now, streamed during the replay
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    node_log = out / NODE_LOG if spawn_node else None
+    node_proc = _start_node(params_file, backend, checkpoint, node_topic, node_log) if spawn_node else None
+    stamps: list[int] = []
     received: dict[int, np.ndarray] = {}
     latency_ms: dict[int, float] = {}
     sent_at: dict[int, float] = {}
     try:
+        rclpy.init()  # inside the try: a failure here still stops the spawned node
         client = rclpy.create_node("hd2reg_replay")
 
         def on_odom(msg: OdometryMsg) -> None:
@@ -69,11 +103,18 @@ def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_t
         client.create_subscription(OdometryMsg, odom_topic, on_odom, 50)
         deadline = time.monotonic() + 60.0
         while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            if node_proc is not None and node_proc.poll() is not None:
+                raise RuntimeError(f"register_node exited with code {node_proc.returncode} before subscribing; "
+                                   f"{node_log}:\n{_log_tail(node_log)}")
             rclpy.spin_once(client, timeout_sec=0.1)
         if pub.get_subscription_count() == 0:
             raise RuntimeError(f"no register_node subscribed to {node_topic!r} within 60 s")
-        t_start, bag_start = time.monotonic(), stamps[0]
-        for stamp, data in tqdm(list(zip(stamps, raw)), disable=not progress, unit="cloud", desc="replay"):
+        t_start, bag_start = time.monotonic(), None
+        for _, data, _ in tqdm(messages, total=source.n_frames, disable=not progress, unit="cloud", desc="replay"):
+            stamp = cdr_header_stamp_ns(data)  # header stamp: what the node stamps its odometry with
+            stamps.append(stamp)
+            if bag_start is None:
+                bag_start = stamp
             if rate:
                 wait_until = t_start + (stamp - bag_start) * 1e-9 / rate
                 while time.monotonic() < wait_until:
@@ -91,26 +132,27 @@ def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_t
     finally:
         rclpy.try_shutdown()
         if node_proc is not None:
-            node_proc.send_signal(signal.SIGINT)
-            try:
-                node_proc.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                node_proc.kill()
+            _stop_node(node_proc)
 
     kept = [i for i, s in enumerate(stamps) if s in received]
     if not kept:
-        raise RuntimeError("the node published no odometry for the replayed clouds")
+        where = f"; node output in {node_log}" if node_log is not None else ""
+        raise RuntimeError(f"the node published no odometry for the replayed clouds{where}")
     poses = np.array([received[stamps[i]] for i in kept])
     poses = invert(poses[0]) @ poses
     gt = None
     if source.gt_poses_lidar is not None:
         gt = source.gt_poses_lidar[kept]
         gt = invert(gt[0]) @ gt
+    extra = {"backend": f"register_node ({backend}) over DDS", "input": str(bag), "clouds_sent": len(stamps),
+             "odometry_received": len(kept)}
+    if node_log is not None:
+        extra["node_log"] = str(node_log.resolve())
     metrics = write_odometry_outputs(out, np.array([stamps[i] for i in kept], dtype=np.int64), poses, gt, None,
-                                     np.array([latency_ms.get(stamps[i], np.nan) for i in kept]),
-                                     extra={"backend": f"register_node ({backend}) over DDS", "input": str(bag),
-                                            "clouds_sent": len(stamps), "odometry_received": len(kept)})
+                                     np.array([latency_ms.get(stamps[i], np.nan) for i in kept]), extra=extra)
     if progress:
         print(format_metrics_table(metrics))
-        print(f"{len(kept)}/{len(stamps)} clouds answered; wrote {Path(out).resolve()}")
+        print(f"{len(kept)}/{len(stamps)} clouds answered; wrote {out.resolve()}")
+        if node_log is not None:
+            print(f"register_node output: {node_log.resolve()}")
     return metrics

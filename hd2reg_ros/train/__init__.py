@@ -1,1 +1,3 @@
-"""Training data: pair datasets (synthetic, KITTI layout, 3DMatch layout), augmentation and batch collation."""
+"""Training: pair datasets (``synthetic_pairs``, ``kitti_pairs``, ``threedmatch_pairs``, ``precomputed_pairs``,
+on ``pair_sample`` / ``pair_dataset`` / ``pair_sampling`` / ``cache``), augmentation, batch collation, validation
+and the trainer."""

@@ -1,6 +1,6 @@
 """Training augmentation of a point-cloud pair: the network's inputs only, never the ground truth.
 
-Contract (the KITTI reference's, B.6, used here for every dataset): a :class:`~.pairs.PairSample` carries the
+Contract (the KITTI reference's, used here for every dataset): a :class:`~.pair_sample.PairSample` carries the
 un-augmented voxelised clouds ``src``/``tgt`` with the exact ``T_tgt_src`` for *them*, and the augmented copies
 ``src_input``/``tgt_input`` the network sees, row for row in the same order. The loss (correspondences, distances,
 rings) is computed on the raw clouds with the raw GT, so nothing here updates ``T_tgt_src``: the random rotation,
@@ -78,7 +78,8 @@ class AugmentConfig:
 
     @classmethod
     def for_indoor(cls, voxel: float = 0.025) -> AugmentConfig:
-        """3DMatch values (B.6): full rotation of src or tgt, noise ±0.0025 m at a 0.025 m voxel, no scale or shift.
+        """3DMatch values (the HD2Reg / Predator 3DMatch training): full rotation of src or tgt, noise ±0.0025 m at
+        a 0.025 m voxel, no scale or shift.
 
         The full rotation is uniform on SO(3) (the reference's Euler 'zyx' with three U[0, 2π) angles is not
         uniform, but covers the same set).

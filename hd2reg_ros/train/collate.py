@@ -1,7 +1,8 @@
-"""Batch collation of one training pair: the KPConv input pyramid plus the loss geometry (D.3).
+"""Batch collation of one training pair: the KPConv input pyramid plus the loss geometry.
 
 The collator runs inside DataLoader workers, so the neighbour searches of the next pair overlap the training step
-of the current one. Batch size is one pair, as in the reference (A.8); src and tgt are stacked inside the pyramid.
+of the current one. Batch size is one pair, as in the HD2Reg and Predator training; src and tgt are stacked inside
+the pyramid.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from torch import Tensor
 
 from ..model.correspondences import ground_truth_correspondences
 from ..model.pyramid import Pyramid, build_pyramid
-from .pairs import PairSample
+from .pair_sample import PairSample
 
 
 @dataclass
@@ -30,7 +31,7 @@ class PairBatch:
         tgt: (M, 3) float32 un-augmented target cloud, target frame.
         T_tgt_src: (4, 4) float64 ground truth between ``src`` and ``tgt`` (not between the inputs).
         correspondences: (C, 2) int64 ``[src_index, tgt_index]`` within ``overlap_radius`` of the warped raw
-            ``src`` (many-to-many, B.1); pass it to the loss as ``correspondences``.
+            ``src`` (many-to-many, as the reference's); pass it to the loss as ``correspondences``.
         meta: the sample's meta plus ``n_correspondences``.
     """
 

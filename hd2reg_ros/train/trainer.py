@@ -7,7 +7,6 @@ permutation per epoch, so a resumed run continues exactly where the interrupted 
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -17,16 +16,19 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
-from ..config import ModelConfig, TrainConfig
+from ..config import LossSection, ModelConfig, TrainConfig
+from ..data.json_strict import dumps_strict
 from ..model.checkpoint import load_checkpoint, save_checkpoint
 from ..model.device import resolve_device
 from ..model.hd2reg import HD2RegNet, parameter_count
-from ..model.losses import DetectorSchedule, HD2RegLoss, LossConfig
+from ..model.losses import HD2RegLoss, LossConfig
 from ..model.pyramid import calibrate_neighbor_limits
 from .augment import AugmentConfig
 from .collate import PairCollator
-from .pairs import (KittiPairDataset, PrecomputedPairs, SyntheticPairDataset, ThreeDMatchPairDataset,
-                    WorldBlockSampler)
+from .kitti_pairs import KittiPairDataset
+from .precomputed_pairs import PrecomputedPairs
+from .synthetic_pairs import SyntheticPairDataset, WorldBlockSampler
+from .threedmatch_pairs import ThreeDMatchPairDataset
 from .validate import validate
 
 LOSS_KEYS = ("circle_low", "circle_high", "overlap", "rank_low", "rank_high", "total")
@@ -34,15 +36,25 @@ SHORT = {"circle_low": "L_FL", "circle_high": "L_FH", "overlap": "L_O", "rank_lo
          "total": "L", "recall_high": "recall"}
 
 
-def loss_config(config: TrainConfig) -> LossConfig:
-    """The preset of the model's kind at its voxel, with the YAML's explicit values on top."""
-    s = config.loss
-    overrides = {k: getattr(s, k) for k in ("pos_radius", "local_neg_radius", "global_neg_radius",
-                                            "overlap_radius") if getattr(s, k) is not None}
-    overrides.update(max_points=s.max_points, w_low=s.w_low, w_high=s.w_high, w_overlap=s.w_overlap,
-                     reference_masking=s.reference_masking)
-    preset = LossConfig.for_indoor if config.model.name == "indoor" else LossConfig.for_lidar
-    return preset(voxel=config.model.first_voxel, **overrides)
+def detector_weight(loss: LossSection, epoch: int, last_val_inlier_ratio: float | None = None) -> float:
+    """The detector (ranking) loss weight w_sal for ``epoch`` under ``loss.detector_policy``.
+
+    'warmup' (the paper): 0 for the first ``loss.warmup_epochs`` epochs, then 1. 'inlier_ratio': 1 iff the last
+    validation inlier ratio is > ``loss.inlier_ratio_threshold``; 0 before the first validation, and it can
+    switch back off. The released code switches on its validation recall > 0.3 instead, which the trainer's
+    validation does not compute (it runs no loss).
+
+    Args:
+        loss: the loss section of the training configuration.
+        epoch: 0-based index of the epoch about to be trained.
+        last_val_inlier_ratio: the validation ``inlier_ratio`` measured after the previous epoch (None before any).
+
+    Returns:
+        0.0 or 1.0.
+    """
+    if loss.detector_policy == "warmup":
+        return 1.0 if epoch >= loss.warmup_epochs else 0.0
+    return 1.0 if last_val_inlier_ratio is not None and last_val_inlier_ratio > loss.inlier_ratio_threshold else 0.0
 
 
 def build_datasets(config: TrainConfig, loss: LossConfig) -> tuple[Dataset, Dataset]:
@@ -110,14 +122,12 @@ class Trainer:
         if config.optim.threads:
             torch.set_num_threads(config.optim.threads)
         torch.manual_seed(config.optim.seed)
-        self.loss_config = loss_config(config)
+        self.loss_config = LossConfig.resolve(config.loss, config.model.name, config.model.first_voxel)
         self.train_set, self.val_set = build_datasets(config, self.loss_config)
         self.model_config = config.model
-        self.schedule = DetectorSchedule(mode=config.loss.detector_policy, warmup_epochs=config.loss.warmup_epochs,
-                                         recall_threshold=config.loss.recall_threshold)
         self.step = 0
         self.epoch = 0
-        self.last_val_recall: float | None = None
+        self.last_val_inlier_ratio: float | None = None
         self.best_rr = -1.0
         self.history: list[dict] = []
 
@@ -163,7 +173,8 @@ class Trainer:
             self.scheduler.load_state_dict(state["scheduler"])
             self.step, self.epoch = int(state["step"]), int(state["epoch"])
             extra = state.get("extra") or {}
-            self.last_val_recall = extra.get("last_val_recall")
+            # "last_val_recall": the key of checkpoints written before the policy was named for what it reads.
+            self.last_val_inlier_ratio = extra.get("last_val_inlier_ratio", extra.get("last_val_recall"))
             self.best_rr = float(extra.get("best_rr", -1.0))
             self.history = list(extra.get("history", []))
             if "generator" in extra:
@@ -177,8 +188,8 @@ class Trainer:
             self.out / name, self.model, self.model_config, optimizer=self.optimizer, scheduler=self.scheduler,
             step=self.step, epoch=self.epoch, metrics=metrics or (self.history[-1] if self.history else {}),
             train_config=self.config.model_dump(),
-            extra={"last_val_recall": self.last_val_recall, "best_rr": self.best_rr, "history": self.history,
-                   "generator": self.generator.get_state()})
+            extra={"last_val_inlier_ratio": self.last_val_inlier_ratio, "best_rr": self.best_rr,
+                   "history": self.history, "generator": self.generator.get_state()})
 
     def _loader(self, start: int, steps: int) -> DataLoader:
         d = self.config.data
@@ -228,7 +239,7 @@ class Trainer:
             while self.step < target:
                 start = self.step % o.epoch_steps
                 steps_this_epoch = min(o.epoch_steps, start + (target - self.step))
-                w = self.schedule.weight(self.epoch, self.last_val_recall)
+                w = detector_weight(self.config.loss, self.epoch, self.last_val_inlier_ratio)
                 t0 = time.perf_counter()
                 for batch in self._loader(start, steps_this_epoch):
                     terms = self.train_step(batch, w)
@@ -238,7 +249,7 @@ class Trainer:
                         skipped += 1
                     else:
                         bar.set_postfix({SHORT[k]: f"{v:.3f}" for k, v in terms.items() if k in SHORT})
-                        log.write(json.dumps({"step": self.step, "epoch": self.epoch, "w_det": w, **terms,
+                        log.write(dumps_strict({"step": self.step, "epoch": self.epoch, "w_det": w, **terms,
                                               "sec": round(time.perf_counter() - t0, 3)}) + "\n")
                         log.flush()
                     t0 = time.perf_counter()
@@ -248,8 +259,8 @@ class Trainer:
                     metrics = {"step": self.step, "epoch": self.epoch, "skipped_steps": skipped,
                                "lr": self.optimizer.param_groups[0]["lr"], **self.validate()}
                     self.history.append(metrics)
-                    self.last_val_recall = metrics.get("inlier_ratio")
-                    log.write(json.dumps({"validation": metrics}) + "\n")
+                    self.last_val_inlier_ratio = metrics.get("inlier_ratio")
+                    log.write(dumps_strict({"validation": metrics}) + "\n")
                     log.flush()
                     tqdm.write(f"validation @ {self.step}: " + ", ".join(
                         f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float)))

@@ -1,4 +1,4 @@
-"""ROS 2 bag round trips through rosbags, in both storages (MCAP and SQLite3)."""
+"""ROS 2 bag round trips through rosbags, in both storages (MCAP and SQLite3). ROS 1 bags: test_bag_ros1.py."""
 
 import numpy as np
 import pytest
@@ -176,3 +176,22 @@ def test_encoded_layout_matches_bag_message(tmp_path, rng):
     assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
         (f.name, f.offset, f.datatype, f.count) for f in enc.fields
     ]
+
+
+def test_cdr_header_stamp_matches_decoded_header(tmp_path, rng, storage):
+    # Replay reads stamps from 12 bytes of CDR; they must equal the decoded header stamp of every message.
+    clouds = make_clouds(rng)
+    path = bag.write_bag(tmp_path / "s", clouds, storage=storage)
+    ts = bag.typestore()
+    raw = list(bag.iter_raw(path, "/points"))
+    assert len(raw) == len(clouds)
+    for _, data, msgtype in raw:
+        msg = ts.deserialize_cdr(data, msgtype)
+        assert bag.cdr_header_stamp_ns(data) == msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        big = ts.serialize_cdr(msg, msgtype, little_endian=False)
+        assert big[:2] == b"\x00\x00" and bag.cdr_header_stamp_ns(big) == bag.cdr_header_stamp_ns(data)
+    assert [bag.cdr_header_stamp_ns(d) for _, d, _ in raw] == [c[0] for c in clouds]
+    with pytest.raises(ValueError, match="too short"):
+        bag.cdr_header_stamp_ns(raw[0][1][:8])
+    with pytest.raises(ValueError, match="encapsulation 0x0003"):
+        bag.cdr_header_stamp_ns(b"\x00\x03" + raw[0][1][2:])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hd2reg_ros.data.kitti import KITTI_TR, KittiSequence, read_bin, read_calib_tr, write_kitti_sequence
-from hd2reg_ros.eval.pose_files import write_kitti_poses
+from hd2reg_ros.data.pose_files import write_kitti_poses
 from hd2reg_ros.geometry.se3 import compose, is_rigid, random_transform, rotation_angle_deg
 
 

@@ -1,10 +1,80 @@
-"""The KITTI pair protocol over a registration function: errors per pair, reported failures count as misses."""
+"""The KITTI pair protocol: the pair rule, the pairs and clouds of a sequence (KITTI folder or sequence source),
+and the protocol over a registration function (errors per pair, reported failures count as misses)."""
 
 import numpy as np
 import pytest
 
-from hd2reg_ros.eval.pair_protocol import run_pair_protocol, summarise_pairs
+from hd2reg_ros.config import PreprocessConfig
+from hd2reg_ros.data.kitti import KittiSequence
+from hd2reg_ros.data.sequence_source import open_sequence
+from hd2reg_ros.data.synthetic.world import generate_sequence
+from hd2reg_ros.eval.pair_protocol import kitti_pair_indices, kitti_protocol_pairs, run_pair_protocol, summarise_pairs
 from hd2reg_ros.geometry.se3 import invert, random_transform
+from hd2reg_ros.registration.preprocess import clean_cloud
+
+
+def _line(x: np.ndarray) -> np.ndarray:
+    return np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+
+
+# ------------------------------------------------------------------------------------------------ the pair rule
+
+
+def test_kitti_rule_straight_line() -> None:
+    # 1.5 m per frame: frame c + 7 is the first one more than 10 m away (10.5 m), so c pairs with c + 6 (9 m).
+    positions = _line(1.5 * np.arange(30))
+    assert kitti_pair_indices(positions) == [(0, 6), (7, 13), (14, 20), (21, 27)]
+    assert kitti_pair_indices(positions, max_lookahead=5) == []  # 10.5 m is never inside a 5-frame window
+    # "More than" is strict: from 27, frame 29 is exactly 3 m away and does not count, so 27 has no partner.
+    assert kitti_pair_indices(positions, min_distance=3.0) == [(0, 2), (3, 5), (6, 8), (9, 11), (12, 14),
+                                                               (15, 17), (18, 20), (21, 23), (24, 26)]
+
+
+def test_kitti_rule_stop_and_go() -> None:
+    # 2 m/frame for frames 0-9 (x = 0..18), a 120-frame stop at x = 18, then 2 m/frame again from x = 20.
+    x = np.concatenate([2.0 * np.arange(10), np.full(120, 18.0), 20.0 + 2.0 * np.arange(10)])
+    # (0, 5): x = 10 is the last within 10 m of 0. From 6 (x = 12) the next far frame (132, x = 24) is beyond
+    # the 100-frame window, so the start slides one frame at a time; from frame 36 the window reaches 135
+    # (x = 30 > 18 + 10) and the pair is (36, 134). From 135 (x = 30) nothing is more than 10 m away.
+    assert kitti_pair_indices(_line(x)) == [(0, 5), (36, 134)]
+
+
+# ------------------------------------------------------------------------------------------------ a sequence's pairs
+
+
+@pytest.fixture(scope="module")
+def short_sequence(tmp_path_factory: pytest.TempPathFactory):
+    return generate_sequence(tmp_path_factory.mktemp("protocol"), frames=12, seed=3, sensor="vlp16",
+                             progress=False)
+
+
+def test_protocol_pairs_of_a_folder_and_of_a_sequence_source_agree(short_sequence) -> None:
+    """``hd2reg pairs`` (a sequence source: KITTI folder or bag) and the benchmark (a KittiSequence) select the
+    same pairs and clean the same clouds: one implementation of the protocol."""
+    seq = KittiSequence(short_sequence)
+    preprocess = PreprocessConfig()
+    clouds, pairs = kitti_protocol_pairs(seq, preprocess=preprocess, min_distance=3.0)
+    assert pairs and pairs == kitti_pair_indices(seq.poses_cam[:, :3, 3], min_distance=3.0)
+    assert sorted(clouds) == sorted({k for p in pairs for k in p})
+    for k, cloud in clouds.items():
+        np.testing.assert_array_equal(cloud, clean_cloud(seq.scan(k)[0], preprocess).xyz)
+    source_clouds, source_pairs = kitti_protocol_pairs(open_sequence(short_sequence), preprocess=preprocess,
+                                                       min_distance=3.0)
+    assert source_pairs == pairs and sorted(source_clouds) == sorted(clouds)
+    for k in clouds:
+        np.testing.assert_array_equal(source_clouds[k], clouds[k])
+    first, first_pairs = kitti_protocol_pairs(open_sequence(short_sequence), max_pairs=1, min_distance=3.0)
+    assert first_pairs == pairs[:1] and sorted(first) == sorted(pairs[0])
+
+
+def test_protocol_pairs_need_ground_truth(short_sequence) -> None:
+    source = open_sequence(short_sequence)
+    source.gt_poses_lidar = None
+    with pytest.raises(ValueError, match="ground-truth poses"):
+        kitti_protocol_pairs(source)
+
+
+# ------------------------------------------------------------------------------------------------ the protocol
 
 
 @pytest.fixture

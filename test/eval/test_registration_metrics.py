@@ -84,3 +84,23 @@ def test_inlier_ratio_and_fmr(rng):
     assert np.isnan(feature_match_recall([]))
     with pytest.raises(ValueError):
         inlier_ratio(src, tgt[:5], T_gt)
+
+
+def test_no_public_name_means_two_things_in_the_package():
+    """A public function or class name is defined in one module only (``main`` aside, each entry point's own):
+    two ``feature_match_recall`` (per pair on inlier ratios here, per anchor on distances in the loss) once
+    meant different things."""
+    import ast
+    from collections import defaultdict
+    from pathlib import Path
+
+    import hd2reg_ros
+
+    package = Path(hd2reg_ros.__file__).parent
+    defined = defaultdict(list)
+    for path in sorted(package.rglob("*.py")):
+        for node in ast.parse(path.read_text(encoding="utf-8")).body:
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and not node.name.startswith("_"):
+                defined[node.name].append(str(path.relative_to(package)))
+    twice = {name: paths for name, paths in defined.items() if len(paths) > 1 and name != "main"}
+    assert not twice, f"names defined in several modules: {twice}"

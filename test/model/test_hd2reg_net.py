@@ -9,7 +9,7 @@ from hd2reg_ros.model.attention import CrossAttention, OverlapAttention, SelfEdg
 from hd2reg_ros.model.hd2reg import OUTPUT_KEYS, HD2RegNet, parameter_count
 from hd2reg_ros.model.pyramid import build_pyramid
 
-# hd2reg-reference.md G: totals include 495 frozen kernel-point values, which are buffers here.
+# The released models' parameter totals include 495 frozen kernel-point values, which are buffers here.
 REFERENCE_3DMATCH = 7_433_715 - 495
 REFERENCE_KITTI = 22_783_283 - 495
 

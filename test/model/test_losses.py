@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,13 +10,14 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from hd2reg_ros.config import LossSection
 from hd2reg_ros.model.correspondences import ground_truth_correspondences, overlap_labels
 from hd2reg_ros.model.losses import (
-    DetectorSchedule,
+    SECTION_FIELDS,
     HD2RegLoss,
     LossConfig,
     circle_loss,
-    feature_match_recall,
+    correspondence_recall,
     local_circle_loss,
     local_ring_indices,
     overlap_loss,
@@ -292,13 +294,13 @@ def test_ranking_loss_matches_loops(rng: np.random.Generator, balanced: bool, nu
     assert got["rank_high"].item() == pytest.approx(exp_high / m, rel=1e-10)
 
 
-def test_feature_match_recall_matches_loops(rng: np.random.Generator) -> None:
+def test_correspondence_recall_matches_loops(rng: np.random.Generator) -> None:
     cd = rng.uniform(0, 0.2, size=(12, 12))
     fd = rng.uniform(0, 2, size=(12, 12))
     r = 0.05
     rows = [i for i in range(12) if min(cd[i]) < r]
     hits = sum(cd[i][int(np.argmin(fd[i]))] < r for i in rows)
-    got = feature_match_recall(torch.tensor(cd), torch.tensor(fd), r)
+    got = correspondence_recall(torch.tensor(cd), torch.tensor(fd), r)
     assert got.item() == pytest.approx(hits / len(rows))
 
 
@@ -383,7 +385,7 @@ def test_hd2reg_loss_without_correspondences_is_finite() -> None:
     assert torch.isfinite(leaves["overlap"].grad).all()
 
 
-# ---------------------------------------------------------------- configuration and schedule
+# ---------------------------------------------------------------- configuration
 
 def test_loss_config_presets() -> None:
     indoor = LossConfig.for_indoor()
@@ -397,14 +399,25 @@ def test_loss_config_presets() -> None:
     assert double.pos_radius == pytest.approx(0.42) and double.global_neg_radius == pytest.approx(1.5)
     assert (indoor.log_scale, indoor.pos_margin, indoor.neg_margin, indoor.w_low) == (16.0, 0.1, 1.4, 0.5)
     with pytest.raises(ValueError):
-        LossConfig(pos_radius=0.1, global_neg_radius=0.2, local_neg_radius=0.05, overlap_radius=0.1)
+        LossConfig.for_lidar(pos_radius=0.1, global_neg_radius=0.2, local_neg_radius=0.05, overlap_radius=0.1)
+    with pytest.raises(TypeError):
+        LossConfig.for_lidar(detector_policy="warmup")  # a training setting, not a value of the loss
 
 
-def test_detector_schedule() -> None:
-    warm = DetectorSchedule()
-    assert [warm.weight(e) for e in (0, 19, 20, 35)] == [0.0, 0.0, 1.0, 1.0]
-    rec = DetectorSchedule(mode="recall")
-    assert rec.weight(0, None) == 0.0 and rec.weight(3, 0.31) == 1.0
-    assert rec.weight(4, 0.3) == 0.0  # strictly greater, and it can switch back off
-    with pytest.raises(ValueError):
-        DetectorSchedule(mode="always")  # type: ignore[arg-type]
+def test_loss_values_have_one_schema_and_one_default() -> None:
+    """LossSection (the YAML's ``loss:``) owns every user-facing default; LossConfig only resolves it."""
+    section_defaults = LossSection()
+    for f in dataclasses.fields(LossConfig):
+        if f.name in LossSection.model_fields:
+            assert f.name in SECTION_FIELDS
+            assert f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING, f.name
+    for preset, voxel in (("lidar", 0.3), ("indoor", 0.025)):
+        resolved = LossConfig.resolve(section_defaults, preset, voxel)
+        for key in ("w_low", "w_high", "w_overlap", "reference_masking"):
+            assert getattr(resolved, key) == getattr(section_defaults, key)
+        assert resolved == (LossConfig.for_lidar(voxel) if preset == "lidar" else LossConfig.for_indoor(voxel))
+    # Explicit section values win over the preset; radii left at null scale with the voxel.
+    custom = LossConfig.resolve(LossSection(max_points=64, pos_radius=0.3, w_low=0.25), "lidar", 0.6)
+    assert (custom.max_points, custom.pos_radius, custom.w_low) == (64, 0.3, 0.25)
+    assert custom.global_neg_radius == pytest.approx(1.5)
+    assert LossConfig.resolve(LossSection(), "indoor").max_points == 256  # the preset's, not the lidar 512

@@ -10,7 +10,7 @@ from hd2reg_ros.config import Config, ModelConfig
 from hd2reg_ros.geometry.se3 import invert, rre_deg, rte_m
 from hd2reg_ros.model.checkpoint import load_checkpoint, sha256
 from hd2reg_ros.registration.hd2reg_registrar import SHIPPED_CHECKPOINT, HD2RegRegistrar
-from hd2reg_ros.train.pairs import SyntheticPairDataset
+from hd2reg_ros.train.synthetic_pairs import SyntheticPairDataset
 
 CARD = SHIPPED_CHECKPOINT.with_suffix(".json")
 

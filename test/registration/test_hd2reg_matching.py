@@ -1,11 +1,13 @@
 """HD2Reg global-to-local matching with oracle descriptors (no trained model needed)."""
 
+import os
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 from hd2reg_ros.config import Config, ModelConfig
-from hd2reg_ros.geometry.se3 import invert, random_transform, rre_deg, rte_m, transform_points
+from hd2reg_ros.geometry.se3 import invert, random_transform, rre_deg, rte_m, transform_from_pose, transform_points
 from hd2reg_ros.geometry.subsample import grid_subsample
 from hd2reg_ros.registration.global_match import ransac_on_correspondences
 from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
@@ -171,3 +173,70 @@ def test_prepared_frames_carry_their_encoding_and_match_the_pair_path(pair):
     for key in full_s:
         np.testing.assert_allclose(reused_s[key], full_s[key], atol=1e-5)
         np.testing.assert_allclose(reused_t[key], full_t[key], atol=1e-5)
+
+
+def test_a_result_departing_from_the_prior_is_cross_checked_from_the_prior(pair):
+    """Descriptors that encode a wrong pose (2 m off): alone, the pipeline lands on it; with the right prior as
+    ``initial_guess`` GICP also runs from the prior and the better-supported (right) pose is kept."""
+    src, tgt, T_gt = pair
+    T_bad = transform_from_pose([2.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]) @ T_gt
+    fs, ft = oracle_outputs(src, tgt, T_bad, np.random.default_rng(0), outlier_fraction=0.3, radius=0.5)
+    alone = matcher().register_features(src, tgt, fs, ft)
+    assert alone.success and rte_m(alone.T_target_source, T_gt) > 1.0
+    prior = random_transform(np.random.default_rng(3), max_angle_deg=1.0, max_translation=0.2) @ T_gt
+    checked = matcher().register_features(src, tgt, fs, ft, initial_guess=prior)
+    assert checked.counts["from_initial_guess"] == 1
+    assert rre_deg(checked.T_target_source, T_gt) < 0.05 and rte_m(checked.T_target_source, T_gt) < 0.01
+    # The paper's pipeline (no GICP) stays global: the guess changes nothing.
+    plain = matcher(refine="none").register_features(src, tgt, fs, ft, initial_guess=prior)
+    assert rte_m(plain.T_target_source, T_gt) > 1.0
+
+
+def test_a_result_that_agrees_with_the_prior_costs_no_second_refinement(pair, monkeypatch):
+    src, tgt, T_gt = pair
+    fs, ft = oracle_outputs(src, tgt, T_gt, np.random.default_rng(0), outlier_fraction=0.5)
+    m = matcher()
+    calls = []
+    original = m._gicp
+    monkeypatch.setattr(m, "_gicp", lambda *a: calls.append(1) or original(*a))
+    result = m.register_features(src, tgt, fs, ft, initial_guess=T_gt)
+    assert result.success and result.counts["from_initial_guess"] == 0 and len(calls) == 1
+
+
+def test_registration_threads_reach_the_neighbour_searches_gicp_and_torch(pair, monkeypatch):
+    import small_gicp
+    import torch
+
+    import hd2reg_ros.model.pyramid as pyramid_module
+    from hd2reg_ros.model.hd2reg import HD2RegNet
+
+    src, tgt, _ = pair
+    seen = {"workers": set(), "gicp": set()}
+    radius_neighbors = pyramid_module.radius_neighbors
+    align = small_gicp.align
+
+    def spy_neighbors(*args):
+        seen["workers"].add(args[4])
+        return radius_neighbors(*args)
+
+    def spy_align(*args, **kwargs):
+        seen["gicp"].add(kwargs["num_threads"])
+        return align(*args, **kwargs)
+
+    monkeypatch.setattr(pyramid_module, "radius_neighbors", spy_neighbors)
+    monkeypatch.setattr(small_gicp, "align", spy_align)
+    threads_before = torch.get_num_threads()
+    try:
+        mc = ModelConfig.lidar(neighbor_limits=[20, 20, 20, 20])
+        config = Config().with_overrides({"registration.threads": 1})
+        registrar = HD2RegRegistrar(config, model=HD2RegNet(mc).eval(), model_config=mc)
+        registrar.register(src, tgt)
+        assert seen["workers"] == {1} and torch.get_num_threads() == 1
+        fs, ft = oracle_outputs(src, tgt, pair[2], np.random.default_rng(0), outlier_fraction=0.5)
+        registrar.register_features(src, tgt, fs, ft)
+        assert seen["gicp"] == {1}
+        registrar.config = Config()  # 0 = every core, read per call
+        registrar.register_features(src, tgt, fs, ft)
+        assert seen["gicp"] == {1, os.cpu_count()}
+    finally:
+        torch.set_num_threads(threads_before)

@@ -20,6 +20,8 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import TransformStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
+from rcl_interfaces.srv import SetParameters  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
@@ -86,6 +88,18 @@ def spin_until(tester, cond, timeout):
     while not cond() and time.monotonic() < deadline:
         rclpy.spin_once(tester, timeout_sec=0.05)
     return cond()
+
+
+def set_parameter(tester, client, name, value):
+    """One parameter through the node's rcl_interfaces/srv/SetParameters service; its SetParametersResult."""
+    request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+    future = client.call_async(request)
+    assert spin_until(tester, future.done, 10), f"no answer setting {name}"
+    return future.result().results[0]
+
+
+def last_values(diags):
+    return {kv.key: kv.value for kv in diags[-1].status[0].values} if diags else {}
 
 
 def test_consecutive_frames_in_odometry_out(ros_env, tmp_path):
@@ -229,3 +243,101 @@ def test_invalid_values_are_refused_and_unknown_keys_warned(ros_env):
     out = "".join(lines)
     assert typo.returncode == 0, out
     assert "unknown parameter 'fpfh.voxl'" in out
+
+
+def test_parameters_at_run_time_are_applied_or_refused(ros_env):
+    """preprocess.min_points applies from the next frame (a cloud is then rejected, then accepted again);
+    node.input_topic and registration.backend are read-only and refused with the reason; a missing checkpoint
+    file is refused."""
+    node = start_node(ros_env, "node.diagnostics_period_sec:=0.2")
+    scene = structured_scene(9)
+    rclpy.init()
+    odoms, diags = [], []
+    try:
+        tester = rclpy.create_node("tester_params")
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub = tester.create_publisher(PointCloud2, "points", qos)
+        tester.create_subscription(Odometry, "odom", odoms.append, 10)
+        tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+        params = tester.create_client(SetParameters, "/register_node/set_parameters")
+        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 20), "node did not come up"
+        assert params.wait_for_service(timeout_sec=10)
+        base = 1_700_000_000_000_000_000
+        pub.publish(cloud_msg(scene, base))
+        assert spin_until(tester, lambda: len(odoms) == 1, 30)
+
+        applied = set_parameter(tester, params, "preprocess.min_points", 1_000_000)
+        assert applied.successful, applied.reason
+        assert spin_until(tester, lambda: last_values(diags).get("parameter_updates") == "1", 10)
+        pub.publish(cloud_msg(scene, base + 100_000_000))
+        assert spin_until(tester, lambda: last_values(diags).get("reject: too few points") == "1", 30), \
+            last_values(diags)
+
+        refused = {name: set_parameter(tester, params, name, value) for name, value in (
+            ("node.input_topic", "elsewhere"), ("registration.backend", "hd2reg"),
+            ("hd2reg.checkpoint", "/nonexistent/model.pt"))}
+
+        assert set_parameter(tester, params, "preprocess.min_points", 200).successful
+        assert spin_until(tester, lambda: last_values(diags).get("parameter_updates") == "2", 10)
+        pub.publish(cloud_msg(scene, base + 200_000_000))
+        assert spin_until(tester, lambda: len(odoms) == 2, 30)
+        spin_until(tester, lambda: False, 0.5)  # one more diagnostics period
+        c = last_values(diags)
+        tester.destroy_node()
+    finally:
+        rclpy.shutdown()
+        out = stop_node(node)
+    assert node.returncode == 0, out
+    for name in ("node.input_topic", "registration.backend"):
+        assert not refused[name].successful
+        assert "read-only" in refused[name].reason and name in refused[name].reason, refused[name].reason
+    assert not refused["hd2reg.checkpoint"].successful
+    assert refused["hd2reg.checkpoint"].reason == "hd2reg.checkpoint: no file at /nonexistent/model.pt"
+    assert c["parameter_updates"] == "2" and c["rejected"] == "1" and c["resets"] == "0", c
+    assert c["backend"] == "fpfh"
+    assert "parameters applied from the next frame: preprocess.min_points=1000000" in out
+    # Frame 1 got no pose (rejected); frame 2 is registered onto frame 0: same scene, the origin.
+    assert [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in odoms] == [base, base + 200_000_000]
+    assert odoms[1].pose.pose.position.x == pytest.approx(0.0, abs=0.05)
+
+
+def test_checkpoint_change_rebuilds_the_model_on_a_running_node(ros_env, tmp_path):
+    """hd2reg.checkpoint set on a running hd2reg node: the worker loads it (the service answers first), the
+    odometry restarts, /diagnostics names the new checkpoint, and the next frames are registered with it."""
+    import shutil
+
+    from hd2reg_ros.registration.hd2reg_registrar import SHIPPED_CHECKPOINT
+
+    other = Path(shutil.copy(SHIPPED_CHECKPOINT, tmp_path / "copy_of_shipped.pt"))
+    node = start_node(ros_env, "registration.backend:=hd2reg", "node.diagnostics_period_sec:=0.2")
+    scene = structured_scene(10)
+    rclpy.init()
+    odoms, diags = [], []
+    try:
+        tester = rclpy.create_node("tester_checkpoint")
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub = tester.create_publisher(PointCloud2, "points", qos)
+        tester.create_subscription(Odometry, "odom", odoms.append, 10)
+        tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+        params = tester.create_client(SetParameters, "/register_node/set_parameters")
+        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 30), "node did not come up"
+        assert params.wait_for_service(timeout_sec=10)
+        assert spin_until(tester, lambda: last_values(diags).get("checkpoint") == "<shipped>", 10)
+        result = set_parameter(tester, params, "hd2reg.checkpoint", str(other))
+        assert result.successful, result.reason
+        assert spin_until(tester, lambda: last_values(diags).get("registrar_rebuilds") == "1", 30), \
+            last_values(diags)
+        c = last_values(diags)
+        base = 1_700_000_000_000_000_000
+        T = make_transform(np.eye(3), [1.0, 0.0, 0.0])  # the second frame 1 m ahead
+        pub.publish(cloud_msg(scene, base))
+        pub.publish(cloud_msg(transform_points(invert(T), scene), base + 100_000_000))
+        assert spin_until(tester, lambda: len(odoms) == 2, 40)
+        tester.destroy_node()
+    finally:
+        rclpy.shutdown()
+        out = stop_node(node)
+    assert node.returncode == 0, out
+    assert c["checkpoint"] == str(other) and c["resets"] == "1" and c["reject: registrar rebuilt"] == "1", c
+    assert "registrar rebuilt in" in out
+    assert odoms[1].pose.pose.position.x == pytest.approx(1.0, abs=0.1), out

@@ -1,5 +1,6 @@
-"""hd2reg replay over real DDS: a synthetic bag through a spawned register_node gives one odometry message per
-cloud and the same poses as the offline CLI on the same bag."""
+"""hd2reg replay over real DDS: a synthetic bag (ROS 2, and the same sequence as a ROS 1 bag) through a spawned
+register_node gives one odometry message per cloud and the same poses as the offline CLI on the same bag; the
+node's output goes to OUT/register_node.log."""
 
 import json
 import os
@@ -11,7 +12,7 @@ import pytest
 pytest.importorskip("rclpy")
 
 from hd2reg_ros.cli import main  # noqa: E402
-from hd2reg_ros.eval.pose_files import read_tum_poses  # noqa: E402
+from hd2reg_ros.data.pose_files import read_tum_poses  # noqa: E402
 
 FRAMES = 6
 
@@ -24,18 +25,36 @@ def ros_env(tmp_path, monkeypatch):
     return dict(os.environ)
 
 
-def test_replay_matches_offline_odometry(tmp_path, ros_env):
+def test_replay_matches_offline_odometry(tmp_path, ros_env, capsys):
+    from ros1_bags import kitti_to_ros1_bag
+
     assert main(["synth", str(tmp_path / "kitti"), "--frames", str(FRAMES), "--sensor", "vlp32", "--seed", "4",
                  "--quiet"]) == 0
+    seq = tmp_path / "kitti" / "sequences" / "00"
     bag = tmp_path / "bag"
-    assert main(["bag", str(tmp_path / "kitti" / "sequences" / "00"), str(bag)]) == 0
-    assert main(["replay", str(bag), "--out", str(tmp_path / "replay"), "--as-fast-as-processed", "--spawn-node",
-                 "--backend", "fpfh", "--quiet"]) == 0
+    assert main(["bag", str(seq), str(bag)]) == 0
+    ros1 = kitti_to_ros1_bag(seq, tmp_path / "run.bag", record_offset_ns=3_000_000)  # record time != header stamp
     assert main(["odometry", str(bag), "--out", str(tmp_path / "offline"), "--backend", "fpfh", "--quiet"]) == 0
-    metrics = json.loads((tmp_path / "replay" / "metrics.json").read_text())
-    assert metrics["clouds_sent"] == metrics["odometry_received"] == FRAMES
-    s_replay, p_replay = read_tum_poses(tmp_path / "replay" / "poses_tum.txt")
     s_offline, p_offline = read_tum_poses(tmp_path / "offline" / "poses_tum.txt")
-    np.testing.assert_array_equal(s_replay, s_offline)  # stamps are the bag's header stamps, never now()
-    np.testing.assert_allclose(p_replay[:, :3, 3], p_offline[:, :3, 3], atol=2e-3)
-    assert (tmp_path / "replay" / "trajectory.png").exists()
+    capsys.readouterr()
+    for name, path in [("replay", bag), ("replay_ros1", ros1)]:
+        out = tmp_path / name
+        assert main(["replay", str(path), "--out", str(out), "--as-fast-as-processed", "--spawn-node",
+                     "--backend", "fpfh"]) == 0
+        printed = capsys.readouterr().out
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["clouds_sent"] == metrics["odometry_received"] == FRAMES, name
+        log = out / "register_node.log"
+        assert metrics["node_log"] == str(log.resolve())
+        assert "[register_node]" in log.read_text()  # the node's own log lines land in the file, not in a pipe
+        assert f"register_node output: {log.resolve()}" in printed
+        s_replay, p_replay = read_tum_poses(out / "poses_tum.txt")
+        np.testing.assert_array_equal(s_replay, s_offline)  # stamps are the bag's header stamps, never now()
+        np.testing.assert_allclose(p_replay[:, :3, 3], p_offline[:, :3, 3], atol=2e-3)
+        assert (out / "trajectory.png").exists()
+
+
+def test_replay_refuses_a_kitti_folder(tmp_path, capsys):
+    assert main(["synth", str(tmp_path / "kitti"), "--frames", "2", "--sensor", "vlp16", "--quiet"]) == 0
+    assert main(["replay", str(tmp_path / "kitti" / "sequences" / "00"), "--out", str(tmp_path / "o")]) == 2
+    assert "replay needs a bag" in capsys.readouterr().err

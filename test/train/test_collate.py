@@ -11,7 +11,7 @@ from hd2reg_ros.model.correspondences import ground_truth_correspondences
 from hd2reg_ros.model.pyramid import build_pyramid
 from hd2reg_ros.train.augment import AugmentConfig
 from hd2reg_ros.train.collate import PairBatch, PairCollator
-from hd2reg_ros.train.pairs import SyntheticPairDataset, WorldBlockSampler
+from hd2reg_ros.train.synthetic_pairs import SyntheticPairDataset, WorldBlockSampler
 
 LIMITS = [20, 20, 20, 20]
 

@@ -9,7 +9,8 @@ from hd2reg_ros.model.hd2reg import HD2RegNet
 from hd2reg_ros.model.losses import HD2RegLoss, LossConfig
 from hd2reg_ros.model.pyramid import calibrate_neighbor_limits
 from hd2reg_ros.train.collate import PairCollator
-from hd2reg_ros.train.pairs import PairSample, SyntheticPairDataset
+from hd2reg_ros.train.pair_sample import PairSample
+from hd2reg_ros.train.synthetic_pairs import SyntheticPairDataset
 from hd2reg_ros.train.validate import validate
 
 MAX_STEPS = 100

@@ -1,4 +1,5 @@
-"""Training pairs: the KITTI pair rule, synthetic / KITTI-layout / 3DMatch datasets, the .npz cache."""
+"""Training pairs: distance sampling, synthetic / KITTI-layout / 3DMatch datasets, the LRU and the .npz cache
+(the benchmark's KITTI pair rule is tested in test/eval/test_pair_protocol.py)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,14 @@ from hd2reg_ros.geometry.se3 import invert, make_transform, rotation_angle_deg, 
 from hd2reg_ros.geometry.subsample import grid_subsample
 from hd2reg_ros.model.correspondences import ground_truth_correspondences
 from hd2reg_ros.train.augment import AugmentConfig
-from hd2reg_ros.train.pairs import (KittiPairDataset, PairSample, PrecomputedPairs, SyntheticPairDataset,
-                                    ThreeDMatchPairDataset, WorldBlockSampler, distance_pairs,
-                                    kitti_pair_indices)
+from hd2reg_ros.eval.pair_protocol import kitti_pair_indices
+from hd2reg_ros.train.cache import ProcessLRU
+from hd2reg_ros.train.kitti_pairs import KittiPairDataset
+from hd2reg_ros.train.pair_sample import PairSample
+from hd2reg_ros.train.pair_sampling import distance_pairs
+from hd2reg_ros.train.precomputed_pairs import PrecomputedPairs
+from hd2reg_ros.train.synthetic_pairs import SyntheticPairDataset, WorldBlockSampler
+from hd2reg_ros.train.threedmatch_pairs import ThreeDMatchPairDataset
 
 RANGES = [(0.5, 3.0), (6.0, 9.0)]
 
@@ -45,26 +51,7 @@ def _point_to_plane(points: np.ndarray, cloud: np.ndarray, radius: float, k: int
     return np.abs(np.einsum("ni,ni->n", points[near] - centre, normals))
 
 
-# ------------------------------------------------------------------------------------------------ pair rules
-
-
-def test_kitti_rule_straight_line() -> None:
-    # 1.5 m per frame: frame c + 7 is the first one more than 10 m away (10.5 m), so c pairs with c + 6 (9 m).
-    positions = _line(1.5 * np.arange(30))
-    assert kitti_pair_indices(positions) == [(0, 6), (7, 13), (14, 20), (21, 27)]
-    assert kitti_pair_indices(positions, max_lookahead=5) == []  # 10.5 m is never inside a 5-frame window
-    # "More than" is strict: from 27, frame 29 is exactly 3 m away and does not count, so 27 has no partner.
-    assert kitti_pair_indices(positions, min_distance=3.0) == [(0, 2), (3, 5), (6, 8), (9, 11), (12, 14),
-                                                               (15, 17), (18, 20), (21, 23), (24, 26)]
-
-
-def test_kitti_rule_stop_and_go() -> None:
-    # 2 m/frame for frames 0-9 (x = 0..18), a 120-frame stop at x = 18, then 2 m/frame again from x = 20.
-    x = np.concatenate([2.0 * np.arange(10), np.full(120, 18.0), 20.0 + 2.0 * np.arange(10)])
-    # (0, 5): x = 10 is the last within 10 m of 0. From 6 (x = 12) the next far frame (132, x = 24) is beyond
-    # the 100-frame window, so the start slides one frame at a time; from frame 36 the window reaches 135
-    # (x = 30 > 18 + 10) and the pair is (36, 134). From 135 (x = 30) nothing is more than 10 m away.
-    assert kitti_pair_indices(_line(x)) == [(0, 5), (36, 134)]
+# ------------------------------------------------------------------------------------------------ pair sampling
 
 
 def test_distance_pairs_in_range(rng: np.random.Generator) -> None:
@@ -226,7 +213,7 @@ def test_kitti_icp_refinement_small_and_cached(tmp_path: Path) -> None:
     assert np.linalg.norm(error[:3, 3]) < 0.02 and rotation_angle_deg(error[:3, :3]) < 0.1
     assert s.meta["icp_refined"]
     T_icp = ds.icp_correction(0)
-    np.testing.assert_allclose(s.T_tgt_src, M @ T_icp)  # FCGF / Predator order (D.2)
+    np.testing.assert_allclose(s.T_tgt_src, M @ T_icp)  # FCGF / Predator order
     assert len(list(cache.glob("*_icp.npy"))) == 1
     exact = KittiPairDataset([seq_dir], distance_range=(3.0, 6.0), pairs_per_sequence=1, icp_refine=True,
                              icp_cache_dir=cache, icp_composition="exact", augment=None, seed=2)
@@ -268,3 +255,19 @@ def test_precomputed_pairs(tmp_path: Path, synth: SyntheticPairDataset, synth_sa
     assert len(subset) == 2 and subset.path(0) is None
     assert _same(subset[0], synth_samples[5]) and _same(subset[1], synth_samples[2])
     assert pickle.loads(pickle.dumps(subset))._memory == {}
+
+
+def test_process_lru_keeps_the_most_recent_and_starts_empty_in_a_copy() -> None:
+    built: list[int] = []
+    cache = ProcessLRU(2)
+
+    def get(key: int) -> int:
+        return cache.get(key, lambda: built.append(key) or key * 10)
+
+    assert [get(1), get(2), get(1), get(3)] == [10, 20, 10, 30]  # 3 evicts 2, the least recently used
+    assert built == [1, 2, 3]
+    get(1)
+    get(2)
+    assert built == [1, 2, 3, 2]
+    copy = pickle.loads(pickle.dumps(cache))
+    assert copy.capacity == 2 and copy._items == {}  # a worker never receives the parent's objects

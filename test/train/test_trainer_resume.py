@@ -12,7 +12,7 @@ from hd2reg_ros.train.trainer import Trainer
 
 def tiny_config() -> TrainConfig:
     return TrainConfig.model_validate({
-        "model": {"first_feats_dim": 8, "gnn_feats_dim": 16},
+        "model": {"first_feats_dim": 8, "gnn_feats_dim": 16, "norm": "instance"},
         "loss": {"max_points": 128, "warmup_epochs": 1},
         "data": {"train_seeds": [1, 2], "val_seeds": [3], "sensors": ["vlp16"], "styles": ["road"],
                  "pairs_per_world": 2, "max_points": 1500, "min_correspondences": 32, "val_pairs": 1,
@@ -50,6 +50,8 @@ def test_resume_matches_an_uninterrupted_run(tmp_path, restore_threads):
     lines = (tmp_path / "straight" / "train_log.jsonl").read_text().splitlines()
     assert sum("validation" in json.loads(line) for line in lines) == 2
     assert (tmp_path / "straight" / "best.pt").exists()
+    # The inlier-ratio detector policy reads the validation inlier ratio, under that name.
+    assert a["extra"]["last_val_inlier_ratio"] == a["extra"]["history"][-1]["inlier_ratio"]
 
 
 def test_init_from_starts_at_step_zero_from_the_given_weights(tmp_path, restore_threads):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hd2reg_ros.eval.pose_files import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
+from hd2reg_ros.data.pose_files import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
 from hd2reg_ros.geometry.se3 import random_transform
 
 
