@@ -1,11 +1,11 @@
 #!/usr/bin/env python3
 """Time one KPConv layer (N = 20k, H = 35, K = 15, 64 -> 128) and the pyramid of two 20k-point clouds on this CPU.
 
-Clouds: KITTI 00 frames 0 and 1 from ../shared/data/real voxelised at 0.3 m (about 20k points each) when present,
+Clouds: frames 0 and 1 of a KITTI-layout folder given with --kitti (KITTI 00: about 20k points each at 0.3 m),
 else a synthetic LiDAR-like scan (ground, walls, poles sampled with range-dependent density) voxelised at 0.3 m.
 Both are trimmed or kept to exactly --points points.
 
-    .venv/bin/python scripts/bench_kpconv.py [--threads 2] [--repeat 5] [--synthetic]
+    .venv/bin/python scripts/bench_kpconv.py [--threads 2] [--repeat 5] [--kitti ../shared/data/real/kitti00_frames0-1]
 """
 
 from __future__ import annotations
@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hd2reg_ros.data.cloud_io import read_points
 from hd2reg_ros.geometry.neighbors import stacked_radius_neighbors
 from hd2reg_ros.geometry.subsample import grid_subsample
 from hd2reg_ros.model.kernel_points import scaled_kernel_points
 from hd2reg_ros.model.kpconv import KPConv
 from hd2reg_ros.model.pyramid import build_pyramid, calibrate_neighbor_limits
 
-KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "kitti00_frames0-1"
 VOXEL, CONV_RADIUS, KP_EXTENT, NUM_LAYERS = 0.30, 4.25, 2.0, 4
 
 
@@ -48,10 +48,9 @@ def synthetic_scan(rng: np.random.Generator, n_raw: int = 150_000) -> np.ndarray
     return np.vstack([ground, *walls, *poles])
 
 
-def load_clouds(n_points: int, synthetic: bool, rng: np.random.Generator) -> tuple[list[np.ndarray], str]:
-    if not synthetic and KITTI.is_dir():
-        raw = [np.fromfile(KITTI / f"{i:06d}.bin", dtype=np.float32).reshape(-1, 3).astype(np.float64)
-               for i in (0, 1)]
+def load_clouds(n_points: int, kitti: str | None, rng: np.random.Generator) -> tuple[list[np.ndarray], str]:
+    if kitti:
+        raw = [read_points(Path(kitti) / f"{i:06d}.bin")[0] for i in (0, 1)]
         source = "KITTI 00 frames 0-1"
     else:
         raw = [synthetic_scan(rng) for _ in range(2)]
@@ -78,11 +77,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--points", type=int, default=20_000)
     parser.add_argument("--neighbors", type=int, default=35)
-    parser.add_argument("--synthetic", action="store_true", help="ignore the KITTI fixture")
+    parser.add_argument("--kitti", default=None, help="KITTI-layout folder with 000000.bin and 000001.bin "
+                                                      "(default: synthetic scans)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
-    (src, tgt), source = load_clouds(args.points, args.synthetic, rng)
+    (src, tgt), source = load_clouds(args.points, args.kitti, rng)
     print(f"clouds: {source}, voxel {VOXEL} m -> {len(src)} + {len(tgt)} points; torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
 

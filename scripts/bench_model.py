@@ -1,10 +1,10 @@
 """Benchmark the HD2Reg network on this CPU: forward time and peak memory per pair, and one training step.
 
-Uses the real KITTI 00 frames 0/1 from ../shared/data/real when present (about 20k points per cloud after 0.3 m
+Uses KITTI 00 frames 0/1 given with ``--kitti DIR`` (a KITTI-layout folder, about 20k points per cloud after 0.3 m
 voxels, the KITTI-size the issue asks for), otherwise two synthetic HDL-64 scans. Each width runs in its own
 subprocess so the peak resident memory (VmHWM) belongs to that configuration alone.
 
-    .venv/bin/python scripts/bench_model.py                 # light default and reference KITTI widths
+    .venv/bin/python scripts/bench_model.py --kitti ../shared/data/real/kitti00_frames0-1   # light and reference widths
     .venv/bin/python scripts/bench_model.py --widths 32:64 64:128
 """
 
@@ -19,16 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "kitti00_frames0-1"
-
-
-def load_pair(voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+def load_pair(voxel: float, kitti: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     from hd2reg_ros.data.kitti import KittiSequence
     from hd2reg_ros.geometry.se3 import invert
     from hd2reg_ros.geometry.subsample import grid_subsample
 
-    if REAL.is_dir():
-        seq = KittiSequence(REAL)
+    if kitti:
+        seq = KittiSequence(Path(kitti))
         src, tgt = seq.scan(1)[0], seq.scan(0)[0]
         T = invert(seq.poses_lidar[0]) @ seq.poses_lidar[1]
         name = "KITTI 00 frames 1->0"
@@ -50,7 +47,7 @@ def peak_rss_mb() -> float:
     return float("nan")
 
 
-def run_one(first: int, gnn: int, repeats: int) -> dict:
+def run_one(first: int, gnn: int, repeats: int, kitti: str | None) -> dict:
     import torch
 
     from hd2reg_ros.config import ModelConfig
@@ -60,7 +57,7 @@ def run_one(first: int, gnn: int, repeats: int) -> dict:
 
     torch.manual_seed(0)
     cfg = ModelConfig.lidar(first_feats_dim=first, gnn_feats_dim=gnn)
-    src, tgt, T, name = load_pair(cfg.first_voxel)
+    src, tgt, T, name = load_pair(cfg.first_voxel, kitti)
     limits = calibrate_neighbor_limits([(src, tgt)], cfg.num_layers, cfg.first_voxel, cfg.conv_radius)
     t0 = time.perf_counter()
     pyramid = build_pyramid(src, tgt, cfg.num_layers, cfg.first_voxel, cfg.conv_radius, limits)
@@ -101,14 +98,17 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--widths", nargs="*", default=["32:64", "256:256"], help="first_feats_dim:gnn_feats_dim")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--kitti", default=None, help="KITTI-layout folder whose frames 1 -> 0 are the pair "
+                                                 "(default: two synthetic HDL-64 scans)")
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.one:
         f, g = map(int, args.one.split(":"))
-        print(json.dumps(run_one(f, g, args.repeats)))
+        print(json.dumps(run_one(f, g, args.repeats, args.kitti)))
         return
     for w in args.widths:
-        out = subprocess.run([sys.executable, __file__, "--one", w, "--repeats", str(args.repeats)],
+        out = subprocess.run([sys.executable, __file__, "--one", w, "--repeats", str(args.repeats)]
+                             + (["--kitti", args.kitti] if args.kitti else []),
                              capture_output=True, text=True)
         if out.returncode != 0:
             print(f"{w}: failed\n{out.stderr[-2000:]}")

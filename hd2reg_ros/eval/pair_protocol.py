@@ -2,7 +2,7 @@
 poses), RRE/RTE per pair, registration recall at 5 deg / 2 m, time per pair.
 
 The pair rule lives here, with the evaluation, because it defines the benchmark; the training datasets
-(``hd2reg_ros.train``) import it from here to train on the same kind of pairs.
+use it from here to train on the same kind of pairs (training sits above evaluation in the layers).
 """
 
 from __future__ import annotations
