@@ -26,14 +26,21 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# Demo: synthetic sequence -> ROS 2 bag -> register_node over DDS (replayed lock-step) -> metrics + trajectory PNG.
+# Demo: synthetic sequence -> ROS 2 bag -> register_node over DDS, replayed lock-step (offline mode: every cloud
+# answered) -> metrics + trajectory PNG; then the live case: the same bag at its own rate (10 Hz) into a node with
+# the default config (live mode: best-effort input, oldest queued frame dropped) -> frames answered and latency.
 BACKEND ?= hd2reg
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(BIN)/hd2reg synth $(DEMO)/kitti --frames $(FRAMES) --seed 7 --sequence 00
 	$(BIN)/hd2reg bag $(DEMO)/kitti/sequences/00 $(DEMO)/bag --storage mcap
+	@echo "== lock-step replay (offline mode) =="
 	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_LOG_DIR=$(CURDIR)/$(DEMO)/ros_log \
 	  $(BIN)/hd2reg replay $(DEMO)/bag --out $(DEMO)/node_$(BACKEND) --as-fast-as-processed --spawn-node \
+	  --backend $(BACKEND) --params-file config/register_node.yaml
+	@echo "== live replay: the bag at rate 1 into the default (live) config =="
+	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_LOG_DIR=$(CURDIR)/$(DEMO)/ros_log \
+	  $(BIN)/hd2reg replay $(DEMO)/bag --out $(DEMO)/node_$(BACKEND)_live --rate 1 --spawn-node \
 	  --backend $(BACKEND) --params-file config/register_node.yaml
 
 clean:

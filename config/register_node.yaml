@@ -40,12 +40,38 @@ register_node:
       min_fine_pairs: 20
       weighted_svd: true
       refine: gicp
+    acceptance:
+      enabled: true
+      hd2reg_min_coarse_inliers: 0
+      hd2reg_min_coarse_inlier_ratio: 0.0
+      hd2reg_min_overlap: 0.0
+      hd2reg_min_structure_overlap: 0.6
+      hd2reg_min_normal_agreement: 0.6
+      hd2reg_max_overlap_rmse: 0.0
+      hd2reg_min_fine_inlier_ratio: 0.0
+      hd2reg_max_coarse_final_deg: 0.0
+      hd2reg_max_coarse_final_m: 0.0
+      hd2reg_min_inlier_overlap_score: 0.0
+      fpfh_min_coarse_inliers: 0
+      fpfh_min_coarse_inlier_ratio: 0.0
+      fpfh_min_overlap: 0.0
+      fpfh_min_structure_overlap: 0.6
+      fpfh_min_normal_agreement: 0.6
+      fpfh_max_overlap_rmse: 0.0
+      fpfh_min_fine_inlier_ratio: 0.0
+      fpfh_max_coarse_final_deg: 0.0
+      fpfh_max_coarse_final_m: 0.0
     odometry:
       step: 1
-      max_translation_m: 5.0
-      max_rotation_deg: 20.0
-      max_prior_deviation_m: 2.0
-      max_bridged_frames: 3
+      max_speed_mps: 50.0
+      max_angular_rate_dps: 90.0
+      max_accel_mps2: 4.0
+      max_angular_accel_dps2: 10.0
+      base_translation_m: 0.1
+      base_rotation_deg: 0.3
+      max_deviation_m: 4.0
+      max_deviation_deg: 8.0
+      max_bridge_sec: 1.5
       use_prior_as_initial_guess: true
     node:
       mode: consecutive
@@ -54,7 +80,7 @@ register_node:
       target_topic: target_points
       slop_sec: 0.05
       sync_queue_size: 10
-      max_frame_gap_sec: 1.0
+      max_frame_gap_sec: 5.0
       diagnostics_period_sec: 1.0
       odom_topic: odom
       transform_topic: ~/transform

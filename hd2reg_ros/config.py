@@ -51,19 +51,48 @@ class FpfhConfig(_Section):
 
 
 class OdometryConfig(_Section):
-    """Consecutive-frame odometry: validation against a constant-velocity prior, and bridging of rejected frames."""
+    """Consecutive-frame odometry: a motion model in time (constant twist from the header stamps) predicts,
+    bounds and bridges; nothing here counts frames (``step`` only selects which frames the node / CLI feed).
 
-    step: int = Field(1, ge=1, description="register every K-th frame")
-    max_translation_m: float = Field(5.0, gt=0.0, description="per input frame (times step), larger motion is "
-                                                              "implausible [m]")
-    max_rotation_deg: float = Field(20.0, gt=0.0, description="per input frame (times step), larger rotation is "
-                                                              "implausible [deg]")
-    max_prior_deviation_m: float = Field(2.0, gt=0.0,
-                                         description="per input frame (times step), reject results farther than "
-                                                     "this from the motion prior [m]")
-    max_bridged_frames: int = Field(3, ge=0,
-                                    description="consecutive rejected frames bridged by the motion prior before "
-                                                "the odometry reports itself lost")
+    Deviation tolerance over dt seconds from the last accepted frame, translation and rotation alike:
+    ``min(base * (1 + dt / dt_v) + accel * (dt^2 / 2 + dt * lag), max_deviation)`` (dt_v: the interval the twist
+    was measured over, lag: its age; hd2reg_ros/odometry/motion_model.py). Beyond it a result is a large
+    correction, accepted only when the next frame's cross-check confirms it. Defaults for a car LiDAR at 10 Hz,
+    checked on the synthetic drives (5-15 m/s, accelerations up to 3.1 m/s^2 and 8.3 deg/s^2 measured on seeds
+    990, 991, 3, 7, 12): the constant-twist prediction there is off by at most 0.03 m / 0.08 deg over 0.1 s,
+    0.77 m / 1.7 deg over 0.5 s and 3.0 m / 5.2 deg over 1 s, under the tolerances 0.24 m / 0.7 deg, 1.2 m /
+    3.1 deg and 4.0 m / 8.0 deg these defaults give (every frame, every 5th, ~1 Hz); over 1.5 s it is off by up
+    to 6.4 m / 9.4 deg, beyond the caps, hence the horizon.
+    """
+
+    step: int = Field(1, ge=1, description="register every K-th frame (the node and the CLI select them; the "
+                                           "motion model sees only the stamps)")
+    max_speed_mps: float = Field(50.0, gt=0.0, description="absolute limit: faster motion is implausible "
+                                                           "(180 km/h; 5 m per frame at 10 Hz) [m/s]")
+    max_angular_rate_dps: float = Field(90.0, gt=0.0, description="absolute limit: faster rotation is implausible "
+                                                                  "(a car's yaw rate stays under ~60 deg/s even in a "
+                                                                  "tight turn) [deg/s]")
+    max_accel_mps2: float = Field(4.0, gt=0.0, description="acceleration bound of the translation tolerance around "
+                                                           "the prediction (normal driving; harder manoeuvres "
+                                                           "pass the large-correction cross-check) [m/s^2]")
+    max_angular_accel_dps2: float = Field(10.0, gt=0.0, description="angular-acceleration bound of the rotation "
+                                                                    "tolerance around the prediction (turn-ins, "
+                                                                    "body sway) [deg/s^2]")
+    base_translation_m: float = Field(0.1, gt=0.0, description="registration noise of one result: the tolerance "
+                                                               "at dt -> 0 is twice this (result + twist); 3x "
+                                                               "closes the cross-check's triangle [m]")
+    base_rotation_deg: float = Field(0.3, gt=0.0, description="registration noise of one result, rotation (GICP "
+                                                              "and FPFH stay far below; the SVD-only pipeline's "
+                                                              "tail is bridged) [deg]")
+    max_deviation_m: float = Field(4.0, gt=0.0, description="cap of the translation tolerance: farther from the "
+                                                            "prediction is a large correction, whatever the "
+                                                            "interval [m]")
+    max_deviation_deg: float = Field(8.0, gt=0.0, description="cap of the rotation tolerance [deg]")
+    max_bridge_sec: float = Field(1.5, gt=0.0, description="horizon of the prediction: rejected frames within this "
+                                                           "time of the last accepted one get the prediction "
+                                                           "(bridged), later ones are lost and re-anchor, and a "
+                                                           "result later than this needs the cross-check; covers a "
+                                                           "node answering at ~1 Hz with jitter [s]")
     use_prior_as_initial_guess: bool = Field(True, description="also refine from the motion prior and keep the "
                                                                "better-supported of the two results (fpfh: "
                                                                "always; hd2reg with refine gicp: when its result "
@@ -143,6 +172,55 @@ class RegistrationConfig(_Section):
                                               "keeps its default); the fpfh backend runs on Open3D's own pool")
 
 
+class AcceptanceConfig(_Section):
+    """Calibrated acceptance of every registration result (``registration/acceptance.py``): a result whose own
+    evidence fails a test is reported as a failure with the test in ``reason``. Thresholds chosen by
+    ``scripts/calibrate_acceptance.py`` on held-out correct and wrong results; their false-accept / false-reject
+    rates: docs/ACCEPTANCE.md. Per backend (the evidence's scale differs); 0 switches a test off."""
+
+    enabled: bool = Field(True, description="judge every result by the tests below (false: the backends' own "
+                                            "checks only)")
+    hd2reg_min_coarse_inliers: int = Field(0, ge=0, description="hd2reg: fewer coarse RANSAC inliers: reject")
+    hd2reg_min_coarse_inlier_ratio: float = Field(0.0, ge=0.0, le=1.0, description="hd2reg: coarse inliers per "
+                                                  "F^H match below this: reject")
+    hd2reg_min_overlap: float = Field(0.0, ge=0.0, le=1.0, description="hd2reg: fraction of source points within "
+                                      "two voxels of the target after alignment below this: reject")
+    hd2reg_min_structure_overlap: float = Field(0.6, ge=0.0, le=1.0, description="hd2reg: the same fraction over "
+                                                "source points on non-horizontal surfaces below this: reject")
+    hd2reg_min_normal_agreement: float = Field(0.6, ge=0.0, le=1.0, description="hd2reg: fraction of overlapping "
+                                               "points whose normal agrees with the target's within 30 deg, below "
+                                               "this: reject")
+    hd2reg_max_overlap_rmse: float = Field(0.0, ge=0.0, description="hd2reg: RMSE of the overlap above this: "
+                                           "reject [m]")
+    hd2reg_min_fine_inlier_ratio: float = Field(0.0, ge=0.0, le=1.0, description="hd2reg: local F^L matches "
+                                                "within two voxels after alignment, per local match, below "
+                                                "this: reject")
+    hd2reg_max_coarse_final_deg: float = Field(0.0, ge=0.0, description="hd2reg: refinement moved the coarse "
+                                               "rotation more than this: reject [deg]")
+    hd2reg_max_coarse_final_m: float = Field(0.0, ge=0.0, description="hd2reg: refinement moved the coarse "
+                                             "translation more than this: reject [m]")
+    hd2reg_min_inlier_overlap_score: float = Field(0.0, ge=0.0, le=1.0, description="hd2reg: mean overlap "
+                                                   "score O of the coarse inliers below this: reject")
+    fpfh_min_coarse_inliers: int = Field(0, ge=0, description="fpfh: fewer RANSAC inliers: reject")
+    fpfh_min_coarse_inlier_ratio: float = Field(0.0, ge=0.0, le=1.0, description="fpfh: RANSAC fitness (coarse "
+                                                "source points within the RANSAC distance) below this: reject")
+    fpfh_min_overlap: float = Field(0.0, ge=0.0, le=1.0, description="fpfh: fraction of source points within "
+                                    "two ICP voxels of the target after alignment below this: reject")
+    fpfh_min_structure_overlap: float = Field(0.6, ge=0.0, le=1.0, description="fpfh: the same fraction over "
+                                              "source points on non-horizontal surfaces below this: reject")
+    fpfh_min_normal_agreement: float = Field(0.6, ge=0.0, le=1.0, description="fpfh: fraction of overlapping "
+                                             "points whose normal agrees with the target's within 30 deg, below "
+                                             "this: reject")
+    fpfh_max_overlap_rmse: float = Field(0.0, ge=0.0, description="fpfh: RMSE of the overlap above this: "
+                                         "reject [m]")
+    fpfh_min_fine_inlier_ratio: float = Field(0.0, ge=0.0, le=1.0, description="fpfh: ICP fitness below this: "
+                                              "reject")
+    fpfh_max_coarse_final_deg: float = Field(0.0, ge=0.0, description="fpfh: ICP moved the RANSAC rotation more "
+                                             "than this: reject [deg]")
+    fpfh_max_coarse_final_m: float = Field(0.0, ge=0.0, description="fpfh: ICP moved the RANSAC translation more "
+                                           "than this: reject [m]")
+
+
 class NodeConfig(_Section):
     """ROS 2 adapter: topics, QoS, frames, queueing. Read by ``ros/`` only; the core ignores it."""
 
@@ -153,8 +231,10 @@ class NodeConfig(_Section):
     target_topic: str = Field("target_points", min_length=1, description="PointCloud2 target (pair mode)")
     slop_sec: float = Field(0.05, ge=0.0, description="pair mode: max stamp difference of a pair [s]")
     sync_queue_size: int = Field(10, ge=1, le=1000, description="pair mode: messages kept waiting for a partner")
-    max_frame_gap_sec: float = Field(1.0, gt=0.0, description="consecutive mode: a larger gap restarts the "
-                                                              "odometry [s]")
+    max_frame_gap_sec: float = Field(5.0, gt=0.0, description="consecutive mode: a larger gap restarts the "
+                                                              "odometry [s]; shorter gaps are the motion model's "
+                                                              "(odometry.max_bridge_sec), so a live node answering "
+                                                              "~1 Hz keeps its trajectory")
     diagnostics_period_sec: float = Field(1.0, gt=0.0, description="period of /diagnostics [s]")
     odom_topic: str = Field("odom", min_length=1, description="nav_msgs/Odometry output")
     transform_topic: str = Field("~/transform", min_length=1,
@@ -165,10 +245,13 @@ class NodeConfig(_Section):
         default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
         description="T_base_lidar as x y z qx qy qz qw (used when base_frame differs from the cloud frame)")
     publish_tf: bool = Field(True, description="broadcast odom_frame -> base_frame on /tf (needs tf2_msgs)")
-    qos_reliability: Literal["best_effort", "reliable"] = Field("best_effort", description="input QoS reliability")
-    qos_depth: int = Field(5, ge=1, le=1000, description="input QoS history depth")
-    queue_size: int = Field(4, ge=1, le=1000, description="bounded work queue between callback and worker")
-    offline: bool = Field(False, description="never drop frames (block the callback instead of dropping the oldest)")
+    qos_reliability: Literal["best_effort", "reliable"] = Field("best_effort", description="input QoS reliability "
+                                                                                          "(live mode)")
+    qos_depth: int = Field(5, ge=1, le=1000, description="input QoS history depth (live mode)")
+    queue_size: int = Field(4, ge=1, le=1000, description="live mode: work queue between callback and worker; "
+                                                          "when full the oldest frame is dropped (counted)")
+    offline: bool = Field(False, description="never drop a frame: reliable keep-all input and an unbounded work "
+                                             "queue (12 B per queued point), whatever qos_* and queue_size say")
     position_covariance_floor: float = Field(1e-4, gt=0.0, description="minimum position variance [m^2]")
     orientation_covariance_floor: float = Field(1e-6, gt=0.0, description="minimum orientation variance [rad^2]")
 
@@ -186,6 +269,7 @@ class Config(_Section):
     registration: RegistrationConfig = RegistrationConfig()
     fpfh: FpfhConfig = FpfhConfig()
     hd2reg: HD2RegConfig = HD2RegConfig()
+    acceptance: AcceptanceConfig = AcceptanceConfig()
     odometry: OdometryConfig = OdometryConfig()
     node: NodeConfig = NodeConfig()
 

@@ -3,11 +3,11 @@
 import sys
 
 import hd2reg_ros.config as config_module
-from hd2reg_ros.config import (FpfhConfig, HD2RegConfig, NodeConfig, OdometryConfig, PreprocessConfig,
-                               RegistrationConfig)
+from hd2reg_ros.config import (AcceptanceConfig, FpfhConfig, HD2RegConfig, NodeConfig, OdometryConfig,
+                               PreprocessConfig, RegistrationConfig)
 
 SECTIONS = {"preprocess": PreprocessConfig, "registration": RegistrationConfig, "fpfh": FpfhConfig,
-            "hd2reg": HD2RegConfig, "odometry": OdometryConfig, "node": NodeConfig}
+            "hd2reg": HD2RegConfig, "acceptance": AcceptanceConfig, "odometry": OdometryConfig, "node": NodeConfig}
 
 
 def trace_reads(monkeypatch) -> set[str]:

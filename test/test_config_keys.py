@@ -18,7 +18,7 @@ from hd2reg_ros.odometry import Odometry
 from hd2reg_ros.registration.factory import make_registrar
 from scene_helpers import structured_scene
 
-CORE = ("preprocess", "registration", "fpfh", "hd2reg", "odometry")
+CORE = ("preprocess", "registration", "fpfh", "hd2reg", "acceptance", "odometry")
 
 
 def frames(n: int = 3):
@@ -53,12 +53,27 @@ def test_the_tracer_sees_reads_and_only_reads(monkeypatch):
     assert reads == {"fpfh.voxel_size"}
 
 
+# Read where frames are selected, not by the odometry (its motion model sees only the stamps): the CLI (below)
+# and the node (test/ros/test_register_node_params.py registers with it).
+FRAME_SELECTION = {"odometry.step"}
+
+
 def test_every_core_key_is_read_by_its_pipeline(monkeypatch):
     reads = trace_reads(monkeypatch)
     run_core(Config().with_overrides({"registration.backend": "fpfh"}))
     run_core(Config().with_overrides({"registration.backend": "hd2reg", "registration.threads": 2}))
-    keys = {k for k in flatten(Config()) if k.split(".")[0] in CORE}
+    keys = {k for k in flatten(Config()) if k.split(".")[0] in CORE} - FRAME_SELECTION
     assert keys - reads == set(), f"keys no code path reads: {sorted(keys - reads)}"
+
+
+def test_frame_selection_keys_are_read_by_the_cli(monkeypatch, tmp_path):
+    from hd2reg_ros.cli import main
+
+    assert main(["synth", str(tmp_path / "kitti"), "--frames", "3", "--sensor", "vlp16", "--quiet"]) == 0
+    reads = trace_reads(monkeypatch)
+    assert main(["odometry", str(tmp_path / "kitti" / "sequences" / "00"), "--out", str(tmp_path / "odom"),
+                 "--backend", "fpfh", "--step", "2", "--quiet"]) == 0
+    assert FRAME_SELECTION <= reads
 
 
 def test_the_node_yaml_holds_exactly_the_schema():

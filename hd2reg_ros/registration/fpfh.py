@@ -3,18 +3,22 @@
 This is the registration a user would reach for without a learned model; the HD2Reg backend must beat it. All
 heavy lifting is Open3D's. What is ours: the per-frame preparation cache (a frame's features are computed once
 and reused as the next pair's target), the optional second ICP from a caller's initial guess (the odometry's
-motion prior), and the honest-failure checks (too few points, low ICP fitness, degenerate geometry).
+motion prior), and the honest-failure checks (too few points, low ICP fitness, degenerate geometry, then the
+calibrated acceptance tests of ``registration/acceptance.py`` on the evidence every result carries).
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from ..config import Config
+from .acceptance import Evidence, accept, alignment_evidence, transform_change
 from .degeneracy import degeneracy_reason, point_to_plane_information
 from .result import RegistrationResult
 
@@ -29,6 +33,7 @@ class FpfhFrame:
     features: _reg.Feature  # FPFH of ``coarse``
     fine: o3d.geometry.PointCloud  # icp_voxel_size, with normals
     prepare_ms: float
+    tree: Any = None  # cKDTree of ``fine``, built on first use as a target (acceptance evidence)
 
 
 def _to_pcd(xyz: np.ndarray) -> o3d.geometry.PointCloud:
@@ -95,6 +100,7 @@ class FpfhRegistrar:
                                          _reg.TransformationEstimationPointToPlane(), criteria) for T0 in starts]
         # Prefer the better-supported solution: higher fitness, then lower RMSE.
         best = max(refined, key=lambda r: (round(r.fitness, 3), -r.inlier_rmse))
+        start = starts[refined.index(best)]
         timings["local"] = (time.perf_counter() - t0) * 1e3
         counts["local_inliers"] = len(best.correspondence_set)
         counts["from_initial_guess"] = int(initial_guess is not None and best is refined[-1] and len(refined) > 1)
@@ -105,11 +111,33 @@ class FpfhRegistrar:
         if len(corr):
             src_pts = np.asarray(source.fine.points)[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
             info = point_to_plane_information(src_pts, np.asarray(target.fine.normals)[corr[:, 1]])
+        evidence = self.evidence(source, target, T, start, coarse, best)
         kwargs = dict(fitness=float(best.fitness), inlier_rmse=float(best.inlier_rmse), information=info,
-                      counts=counts, timings_ms=timings)
+                      counts=counts, timings_ms=timings, evidence=evidence.as_dict())
         if best.fitness < c.min_fitness:
             return RegistrationResult.failure(f"ICP fitness {best.fitness:.3f} below {c.min_fitness}", **kwargs)
-        reason = degeneracy_reason(info)
+        reason = degeneracy_reason(info) or accept(evidence, self.config)
         if reason:
             return RegistrationResult.failure(reason, **kwargs)
         return RegistrationResult(T_target_source=T, success=True, **kwargs)
+
+    def evidence(self, source: FpfhFrame, target: FpfhFrame, T: np.ndarray, start: np.ndarray, coarse,
+                 icp) -> Evidence:
+        """The acceptance evidence of a result (``registration/acceptance.py``), on the ICP clouds with a gate of
+        two ICP voxels; the coarse stage is the RANSAC (its inlier ratio: RANSAC fitness), the fine stage the ICP
+        (ratio: ICP fitness), and coarse-to-final compares the ICP result with the start it refined."""
+        c = self.config.fpfh
+        if target.tree is None:
+            target.tree = cKDTree(np.asarray(target.fine.points))
+        src = np.asarray(source.fine.points)
+        warped = src @ T[:3, :3].T + T[:3, 3]
+        normals = np.asarray(source.fine.normals) if source.fine.has_normals() else None
+        geo = alignment_evidence(target.tree, warped, 2.0 * c.icp_voxel_size, np.asarray(target.fine.normals),
+                                 normals, T[:3, :3])
+        deg, m = transform_change(start, T)
+        return Evidence(backend=self.name, source_points=len(src), overlap=geo.overlap,
+                        overlap_rmse=geo.overlap_rmse, structure_points=geo.structure_points,
+                        structure_overlap=geo.structure_overlap, normal_agreement=geo.normal_agreement,
+                        coarse_inliers=len(coarse.correspondence_set), coarse_inlier_ratio=float(coarse.fitness),
+                        fine_inliers=len(icp.correspondence_set), fine_inlier_ratio=float(icp.fitness),
+                        coarse_final_deg=deg, coarse_final_m=m)

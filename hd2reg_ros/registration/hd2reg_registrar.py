@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 from ..config import Config
 from ..geometry.se3 import invert, rotation_angle_deg, transform_points
 from ..geometry.subsample import grid_subsample
+from .acceptance import Evidence, accept, alignment_evidence, transform_change
 from .degeneracy import degeneracy_reason, point_to_plane_information
 from .global_match import descriptor_matches, global_ransac, sample_by_score
 from .local_match import fine_alignment, local_cell_matches
@@ -42,7 +43,7 @@ class HD2RegFrame:
     pyramid: Any = None  # Pyramid of this cloud alone
     encoding: Any = None  # Encoding of this cloud alone
     timings_ms: dict = field(default_factory=dict)  # pyramid / encoder time spent in prepare
-    normals: np.ndarray | None = field(default=None, repr=False)  # filled on first use (degeneracy check)
+    normals: np.ndarray | None = field(default=None, repr=False)  # filled on first use (degeneracy, acceptance)
 
 
 def respread(s: np.ndarray) -> np.ndarray:
@@ -178,22 +179,27 @@ class HD2RegRegistrar:
                                                   f"({len(frame.points)} < {self.min_points})", timings_ms=timings)
         fs, ft, t_net = self.features(source, target)
         timings.update({k: timings.get(k, 0.0) + v for k, v in t_net.items()})
-        if target.normals is None:
-            target.normals = _normals(target.points, radius=3.0 * self.model_config.first_voxel)
+        # Normals are cached on the frame: in odometry this source is the next pair's target.
+        for frame in (source, target):
+            if frame.normals is None:
+                frame.normals = _normals(frame.points, radius=3.0 * self.model_config.first_voxel)
         result = self.register_features(source.points, target.points, fs, ft, target_normals=target.normals,
-                                        initial_guess=initial_guess)
+                                        initial_guess=initial_guess, source_normals=source.normals)
         result.timings_ms = {**timings, **result.timings_ms}
         return result
 
     # -- matching (no network) ------------------------------------------------------------------------------------
     def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict,
                           target_normals: np.ndarray | None = None,
-                          initial_guess: np.ndarray | None = None) -> RegistrationResult:
+                          initial_guess: np.ndarray | None = None,
+                          source_normals: np.ndarray | None = None) -> RegistrationResult:
         """Global-to-local matching given per-point outputs.
 
         src (N, 3), tgt (M, 3) float64; fs/ft: dicts with f_low (·, C), f_high (·, C) unit descriptors and
         s_low, s_high, overlap (·,) in [0, 1]; target_normals (M, 3) for the degeneracy check (estimated when
-        None); initial_guess (4, 4) T_target_source for the cross-check of the module docstring.
+        None); initial_guess (4, 4) T_target_source for the cross-check of the module docstring; source_normals
+        (N, 3) for the acceptance evidence (estimated when None). The result carries its acceptance evidence
+        (``registration/acceptance.py``) and fails with an ``"acceptance: ..."`` reason when a test fails.
         """
         c = self.config.hd2reg
         rng = np.random.default_rng(self.config.registration.seed)
@@ -212,10 +218,16 @@ class HD2RegRegistrar:
         timings["global"] = (time.perf_counter() - t0) * 1e3
         counts.update(keypoints_source=len(ks), keypoints_target=len(kt), coarse_matches=len(pairs),
                       coarse_inliers=len(coarse.inliers))
+        evidence = Evidence(backend=self.name, source_points=len(src), coarse_inliers=len(coarse.inliers),
+                            coarse_inlier_ratio=len(coarse.inliers) / len(pairs) if len(pairs) else 0.0)
+        if len(coarse.inliers):
+            i_s, i_t = ks[coarse.inliers[:, 0]], kt[coarse.inliers[:, 1]]
+            evidence.inlier_overlap_score = float(np.mean(np.concatenate([fs["overlap"][i_s], ft["overlap"][i_t]])))
+            evidence.inlier_saliency = float(np.mean(np.concatenate([fs["s_high"][i_s], ft["s_high"][i_t]])))
         if len(coarse.inliers) < c.min_coarse_inliers:
             return RegistrationResult.failure(
                 f"coarse stage has too little support ({len(coarse.inliers)} inliers < {c.min_coarse_inliers})",
-                fitness=coarse.fitness, counts=counts, timings_ms=timings)
+                fitness=coarse.fitness, counts=counts, timings_ms=timings, evidence=evidence.as_dict())
 
         t0 = time.perf_counter()
         anchors = np.column_stack([ks[coarse.inliers[:, 0]], kt[coarse.inliers[:, 1]]])
@@ -246,18 +258,34 @@ class HD2RegRegistrar:
         # alignment), not on the fitted pairs: a plane or a corridor gives a transform that is arbitrary along its
         # free directions, whatever the descriptors say, while fine pairs clustered on a few surfaces of a
         # well-constrained scene do not (test_matches_on_one_plane_of_a_constrained_scene_are_not_degenerate).
+        t0 = time.perf_counter()
         warped = transform_points(T, src)
-        dist, nn = tree.query(warped, distance_upper_bound=self.overlap_gate, workers=self.workers)
-        overlap = np.isfinite(dist)
-        counts["overlap_points"] = int(overlap.sum())
         if target_normals is None:
             target_normals = _normals(tgt, radius=3.0 * self.model_config.first_voxel)
+        if source_normals is None:
+            source_normals = _normals(src, radius=3.0 * self.model_config.first_voxel)
+        geo = alignment_evidence(tree, warped, self.overlap_gate, target_normals, source_normals, T[:3, :3],
+                                 self.workers)
+        overlap, nn = geo.overlap_mask, geo.nn
+        counts["overlap_points"] = int(overlap.sum())
         info = point_to_plane_information(warped[overlap], target_normals[nn[overlap]]) if overlap.sum() >= 6 \
             else None
-        rmse = float(np.sqrt(np.mean(dist[overlap] ** 2))) if overlap.any() else float("nan")
-        kwargs = dict(fitness=coarse.fitness, inlier_rmse=rmse, information=info, counts=counts,
-                      timings_ms=timings)
-        reason = degeneracy_reason(info)
+        evidence.overlap, evidence.overlap_rmse = geo.overlap, geo.overlap_rmse
+        evidence.structure_points, evidence.structure_overlap = geo.structure_points, geo.structure_overlap
+        evidence.normal_agreement = geo.normal_agreement
+        if len(fine_pairs):
+            gap = np.linalg.norm(warped[fine_pairs[:, 0]] - tgt[fine_pairs[:, 1]], axis=1)
+            evidence.fine_inliers = int(np.sum(gap < self.overlap_gate))
+            evidence.fine_inlier_ratio = evidence.fine_inliers / len(fine_pairs)
+        else:
+            evidence.fine_inlier_ratio = 0.0
+        # How far the refinement moved its start: the coarse transform, or the prior when that result was kept.
+        start = initial_guess if counts.get("from_initial_guess") else coarse.T_target_source
+        evidence.coarse_final_deg, evidence.coarse_final_m = transform_change(start, T)
+        timings["acceptance"] = (time.perf_counter() - t0) * 1e3
+        kwargs = dict(fitness=coarse.fitness, inlier_rmse=geo.overlap_rmse, information=info, counts=counts,
+                      timings_ms=timings, evidence=evidence.as_dict())
+        reason = degeneracy_reason(info) or accept(evidence, self.config)
         if reason:
             return RegistrationResult.failure(reason, **kwargs)
         return RegistrationResult(T_target_source=T, success=True,

@@ -13,6 +13,11 @@ class RegistrationResult:
 
     ``T_target_source`` (4, 4) maps source points into the target frame. When ``success`` is False the transform
     must not be used as a pose: ``reason`` says why, and the transform is the identity.
+
+    ``evidence`` is what the result says about itself (:class:`~hd2reg_ros.registration.acceptance.Evidence` as a
+    dict: overlap, structure overlap, RMSE, stage inliers and ratios, coarse-to-final change, scores); ``success``
+    is decided from it by the calibrated acceptance tests (docs/ACCEPTANCE.md), whose failure reasons start with
+    ``"acceptance: "``. Empty when registration stopped before there was a transform to judge.
     """
 
     T_target_source: np.ndarray
@@ -23,6 +28,7 @@ class RegistrationResult:
     information: np.ndarray | None = None  # (6, 6) point-to-plane information, order (rx, ry, rz, tx, ty, tz)
     counts: dict[str, int] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    evidence: dict = field(default_factory=dict)
 
     @classmethod
     def failure(cls, reason: str, **kwargs) -> "RegistrationResult":
@@ -38,4 +44,5 @@ class RegistrationResult:
             "T_target_source": self.T_target_source.tolist(),
             "counts": dict(self.counts),
             "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
+            "evidence": dict(self.evidence),
         }

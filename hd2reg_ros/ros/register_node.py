@@ -5,6 +5,37 @@ Thin over the core: the subscription callback only decodes, validates and enqueu
 erratic on this stack, see docs). Every parameter is declared from the core schema (``hd2reg_ros.config``), named
 ``group.key``, so the YAML in ``config/`` is the same file the CLI reads.
 
+Input QoS, queueing and the offline guarantee:
+- No callback ever blocks the executor: it decodes the cloud (xyz float32, 12 B per point) and appends it to the
+  work queue, so ``~/reset``, ``/diagnostics`` and parameter services answer while a backlog is processed.
+- Live mode (default): subscription ``node.qos_reliability`` / ``node.qos_depth`` (best effort, depth 5: sensor
+  data); the work queue holds ``node.queue_size`` frames and drops the OLDEST when full (``dropped``).
+- Offline mode (``node.offline: true``): the subscription is RELIABLE + KEEP_ALL whatever ``node.qos_*`` say, and
+  the work queue is unbounded: every cloud any reliable publisher sends is answered, at the node's own pace. Memory
+  is the backlog: 12 B per point of each queued cloud (1.4 MB for a 120k-point HDL-64 scan; ``queue_mb`` in the
+  diagnostics). A best-effort publisher does not match a reliable subscription: the node warns (incompatible QoS).
+  Why not back-pressure through DDS (stop taking while the queue is full)? Measured with Fast DDS (Jazzy
+  wheels): a KEEP_ALL reader whose application takes nothing keeps up to 5000 samples (its resource limit) and the
+  publisher never blocks (publish() <= 9 ms); past 5000 the reader stops acknowledging and a KEEP_LAST writer
+  (rclpy's default, ``ros2 bag play``, ``hd2reg replay``) overwrites its unacknowledged samples: 5011 of 7000
+  delivered; a KEEP_ALL writer kept the rest in its own history (7000 of 7000, publish() still not blocking). So
+  holding back would only move the backlog into DDS (raw bytes, invisible to the diagnostics) and turn it into
+  loss at 5000; taking every sample at once is lossless for any reliable publisher. Pacing an offline run is the
+  sender's: ``hd2reg replay --as-fast-as-processed`` (lock-step) or a rate the node keeps up with.
+
+Latency in ``/diagnostics`` (mean / max over the last ``LATENCY_WINDOW`` outputs): ``latency_ms_*`` = the cloud's
+arrival in the callback -> its output published (queue wait + processing; meaningful for bags and live sensors
+alike, on the monotonic clock); ``stamp_latency_ms_*`` = the node's clock at publishing - the cloud's header stamp,
+reported only when the stamps live on the node's clock (a live driver on wall time, or ``use_sim_time`` with a
+bag played with ``--clock``), i.e. between -1 s and 600 s, else ``n/a``.
+
+Memory over long runs: glibc gives every thread that allocates its own malloc arena and keeps freed memory of
+the per-frame allocations (numpy / torch / open3d, tens of MB of varying size) in them. The node caps the arenas
+(``mallopt(M_ARENA_MAX, 2)`` at start-up, before any thread) and returns free heap memory to the system
+(``malloc_trim(0)``) after a frame when no other frame waits, else every ``TRIM_EVERY`` frames; ``rss_mb`` is in
+the diagnostics. Reject reasons are counted by kind (numbers replaced by ``#``, at most ``MAX_REASON_KEYS``
+kinds), so their table cannot grow with the run.
+
 Frames and stamps:
 - ``odom`` (nav_msgs/Odometry): header.frame_id = ``node.odom_frame``, child = ``node.base_frame`` (or the cloud's
   frame when empty), pose of the base in odom, twist in the child frame from the last motion and stamp difference.
@@ -14,9 +45,10 @@ Frames and stamps:
 - pair mode: ``~/transform`` is target <- source per approximately synchronised pair: header.frame_id = the target
   cloud's frame, child = the source cloud's frame (``_source`` appended when both are equal), stamp = source stamp.
 - Outputs carry the input cloud's header stamp, never ``now()``.
-- ``/diagnostics`` once per ``node.diagnostics_period_sec``: input rate, processing time, queue depth, drops,
-  rejects by reason, resets, parameter updates and registrar rebuilds, last error. ``~/reset`` (std_srvs/Trigger)
-  answers at once, also during inference: the worker restarts the odometry before its next frame.
+- ``/diagnostics`` once per ``node.diagnostics_period_sec``: input rate, processing time, latency, queue depth
+  and size, drops, rejects by reason, resets, parameter updates and registrar rebuilds, RSS, last error.
+  ``~/reset`` (std_srvs/Trigger) answers at once, also during inference and with a backlog: the worker restarts
+  the odometry before its next frame.
 
 Parameters at run time (``ros2 param set``): ``node.*`` and ``registration.backend`` are read-only (they shape the
 node: topics, QoS, queues, frames, timers, the backend) and are refused by rclpy ("Trying to set a read-only
@@ -30,17 +62,21 @@ checkpoint or device loads a new registrar and restarts the odometry; an FPFH pr
 
 from __future__ import annotations
 
-import queue
+import collections
+import ctypes
+import ctypes.util
+import re
 import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import rclpy
 from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry as OdometryMsg
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -75,11 +111,135 @@ RESTART_KEYS = {"fpfh": ("fpfh.voxel_size", "fpfh.normal_radius", "fpfh.feature_
                 "hd2reg": ()}
 
 
+# malloc_trim after a frame when the work queue is empty, else every TRIM_EVERY frames (see the docstring).
+TRIM_EVERY = 10
+# Latency statistics (/diagnostics) are over the last LATENCY_WINDOW outputs.
+LATENCY_WINDOW = 50
+# Reject reasons are counted by kind; past this many kinds, new ones count as "other".
+MAX_REASON_KEYS = 32
+_NUMBER = re.compile(r"(?<![A-Za-z_\d.])[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?")  # not in names
+
+
+def reason_key(reason: str) -> str:
+    """The kind of a reason: without its parenthesised detail, numbers as ``#``.
+
+    "too few points (812)" -> "too few points"; "implausible translation 6.20 m over 1 frame(s)" ->
+    "implausible translation # m over # frame(s)"; digits inside a word stay ("malformed PointCloud2")."""
+    return _NUMBER.sub("#", reason.split(" (")[0]).strip() or "unspecified"
+
+
 @dataclass
 class _Frame:
     stamp_ns: int
     frame_id: str
     xyz: np.ndarray
+    received: float = field(default_factory=time.monotonic)  # arrival in the callback (monotonic clock)
+
+
+def _compact(xyz: np.ndarray) -> np.ndarray:
+    """float32 when that is exact (clouds sent as float32 fields: 12 B per queued point instead of 24)."""
+    x32 = xyz.astype(np.float32)
+    return x32 if np.array_equal(x32, xyz) else xyz
+
+
+def _xyz64(frame: _Frame) -> np.ndarray:
+    return np.asarray(frame.xyz, dtype=np.float64)
+
+
+def _job_nbytes(job) -> int:
+    return sum(f.xyz.nbytes for f in job) if isinstance(job, tuple) else job.xyz.nbytes
+
+
+def _job_received(job) -> float:
+    return max(f.received for f in job) if isinstance(job, tuple) else job.received
+
+
+class WorkQueue:
+    """Callbacks -> worker. ``put`` never blocks: bounded (``maxsize``) dropping the oldest job, or unbounded.
+
+    Thread-safe; counts the bytes of the queued clouds and the largest depth reached."""
+
+    def __init__(self, maxsize: int | None):
+        self.maxsize = maxsize  # None: unbounded (offline)
+        self._jobs: collections.deque = collections.deque()
+        self._cond = threading.Condition()
+        self.nbytes = 0
+        self.peak = 0
+
+    def put(self, job) -> int:
+        """Append ``job``; return how many of the oldest jobs were dropped to make room."""
+        dropped = 0
+        with self._cond:
+            while self.maxsize is not None and len(self._jobs) >= self.maxsize:
+                self.nbytes -= _job_nbytes(self._jobs.popleft())
+                dropped += 1
+            self._jobs.append(job)
+            self.nbytes += _job_nbytes(job)
+            self.peak = max(self.peak, len(self._jobs))
+            self._cond.notify()
+        return dropped
+
+    def get(self, timeout: float):
+        """The oldest job, or None after ``timeout`` seconds without one."""
+        with self._cond:
+            if not self._jobs:
+                self._cond.wait(timeout)
+            if not self._jobs:
+                return None
+            job = self._jobs.popleft()
+            self.nbytes -= _job_nbytes(job)
+            return job
+
+    def qsize(self) -> int:
+        return len(self._jobs)
+
+
+_LIBC = None
+
+
+def _libc():
+    global _LIBC
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _LIBC.malloc_trim  # glibc only
+        except (OSError, AttributeError):
+            _LIBC = False
+    return _LIBC or None
+
+
+def limit_malloc_arenas(arenas: int = 2) -> bool:
+    """``mallopt(M_ARENA_MAX, arenas)``: call before threads start. False where there is no glibc."""
+    libc = _libc()
+    return bool(libc and libc.mallopt(-8, int(arenas)))  # M_ARENA_MAX = -8 (malloc.h)
+
+
+def trim_malloc() -> None:
+    """Return free heap memory of every arena to the system (glibc ``malloc_trim(0)``)."""
+    libc = _libc()
+    if libc:
+        libc.malloc_trim(0)
+
+
+def rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def input_qos(nc) -> QoSProfile:
+    """The input subscription's QoS: offline = reliable + keep-all (lossless); live = the node.qos_* keys."""
+    if nc.offline:
+        return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=nc.qos_depth, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    reliability = ReliabilityPolicy.RELIABLE if nc.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nc.qos_depth, reliability=reliability,
+                      durability=DurabilityPolicy.VOLATILE)
 
 
 def stamp_to_ns(stamp) -> int:
@@ -124,14 +284,17 @@ class RegisterNode(Node):
         self.T_base_lidar = transform_from_pose(nc.extrinsic_base_lidar[:3], nc.extrinsic_base_lidar[3:])
         self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0, "skipped": 0, "resets": 0,
                          "parameter_updates": 0, "registrar_rebuilds": 0, "rebuild_failures": 0}
-        self.reject_reasons: dict[str, int] = {}
+        self.reject_reasons: dict[str, int] = {}  # by kind (reason_key), at most MAX_REASON_KEYS + "other"
         self.last_error = ""
-        self._processing_ms: list[float] = []
-        self._received_at: list[float] = []
+        self._processing_ms: collections.deque[float] = collections.deque(maxlen=50)
+        self._received_at: collections.deque[float] = collections.deque(maxlen=50)
+        self._latency_ms: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW)
+        self._stamp_latency_ms: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW)
         self._reset_requested = threading.Event()
         self._last_stamp: int | None = None
         self.sync = ApproximateTimeSync(int(nc.slop_sec * 1e9), nc.sync_queue_size)
-        self._queue: queue.Queue[_Frame] = queue.Queue(maxsize=nc.queue_size)
+        # Offline: unbounded, nothing dropped (see the module docstring); live: node.queue_size, oldest dropped.
+        self._queue = WorkQueue(None if nc.offline else nc.queue_size)
         self._stop = threading.Event()
         self._prev: tuple[int, np.ndarray] | None = None  # (stamp_ns, T_odom_base)
         self._frames_since_restart = 0  # odometry.step: every K-th frame is registered
@@ -141,15 +304,18 @@ class RegisterNode(Node):
         self._pending: Config | None = None
         self._failed_model: tuple[str, str] | None = None
 
-        reliability = ReliabilityPolicy.RELIABLE if nc.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=nc.qos_depth, reliability=reliability,
-                         durability=DurabilityPolicy.VOLATILE)
+        qos = input_qos(nc)
+        qos_note = ("reliable, keep-all, unbounded work queue (offline; node.qos_reliability="
+                    f"{nc.qos_reliability} and node.qos_depth={nc.qos_depth} apply to live mode)") if nc.offline else \
+            f"{nc.qos_reliability}, depth {nc.qos_depth}, work queue {nc.queue_size} dropping the oldest (live)"
+        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
         if nc.mode == "pair":
             self.subs = [self.create_subscription(PointCloud2, topic, lambda m, s=stream: self._on_pair_cloud(s, m),
-                                                  qos)
+                                                  qos, event_callbacks=events)
                          for stream, topic in (("source", nc.source_topic), ("target", nc.target_topic))]
         else:
-            self.subs = [self.create_subscription(PointCloud2, nc.input_topic, self._on_cloud, qos)]
+            self.subs = [self.create_subscription(PointCloud2, nc.input_topic, self._on_cloud, qos,
+                                                  event_callbacks=events)]
         self.pub_odom = self.create_publisher(OdometryMsg, nc.odom_topic, 10)
         self.pub_tf_step = self.create_publisher(TransformStamped, nc.transform_topic, 10)
         self.pub_tf = self.create_publisher(TFMessage, "/tf", 100) if (TFMessage and nc.publish_tf) else None
@@ -161,8 +327,8 @@ class RegisterNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._worker = threading.Thread(target=self._work, name="hd2reg-worker", daemon=True)
         self._worker.start()
-        self.get_logger().info(f"{nc.mode} mode, listening on {[s.topic_name for s in self.subs]}, publishing "
-                               f"{self.pub_odom.topic_name} and {self.pub_tf_step.topic_name} "
+        self.get_logger().info(f"{nc.mode} mode, listening on {[s.topic_name for s in self.subs]} ({qos_note}), "
+                               f"publishing {self.pub_odom.topic_name} and {self.pub_tf_step.topic_name} "
                                f"({nc.odom_frame} -> {nc.base_frame or '<cloud frame>'})")
 
     # --- parameters -------------------------------------------------------------------------------------------
@@ -228,25 +394,38 @@ class RegisterNode(Node):
         return registrar_config_problem(new, set(changes))
 
     # --- input side (executor thread) ---------------------------------------------------------------------------
+    def _count_reason(self, reason: str) -> None:
+        """Count a reason by its kind; the table is bounded (MAX_REASON_KEYS kinds, then "other")."""
+        key = reason_key(reason)
+        if key not in self.reject_reasons and len(self.reject_reasons) >= MAX_REASON_KEYS:
+            key = "other"
+        self.reject_reasons[key] = self.reject_reasons.get(key, 0) + 1
+
     def _reject(self, reason: str) -> None:
         self.counters["rejected"] += 1
         self.last_error = reason
-        key = reason.split(" (")[0]
-        self.reject_reasons[key] = self.reject_reasons.get(key, 0) + 1
+        self._count_reason(reason)
         self.get_logger().warning(f"cloud rejected: {reason}", throttle_duration_sec=1.0)
 
+    def _on_incompatible_qos(self, info) -> None:
+        nc = self.config.node
+        self.get_logger().warning(
+            f"a publisher's QoS is incompatible with this subscription ({input_qos(nc).reliability.name.lower()}"
+            f"{', offline mode' if nc.offline else ''}); its clouds are not received. A best-effort publisher needs "
+            f"node.offline: false and node.qos_reliability: best_effort", throttle_duration_sec=5.0)
+
     def _decode(self, msg: PointCloud2) -> _Frame | None:
+        received = time.monotonic()
         self.counters["received"] += 1
-        self._received_at = (self._received_at + [time.monotonic()])[-50:]
+        self._received_at.append(received)
         try:
             cloud = decode_msg(msg)
         except PointCloud2Error as e:
             self._reject(f"malformed PointCloud2 ({e})")
             return None
         if cloud.n_nonfinite:
-            self.reject_reasons["non-finite points dropped"] = self.reject_reasons.get(
-                "non-finite points dropped", 0) + 1
-        return _Frame(stamp_to_ns(msg.header.stamp), msg.header.frame_id, cloud.xyz)
+            self._count_reason("non-finite points dropped")
+        return _Frame(stamp_to_ns(msg.header.stamp), msg.header.frame_id, _compact(cloud.xyz), received)
 
     def _on_cloud(self, msg: PointCloud2) -> None:
         frame = self._decode(msg)
@@ -261,24 +440,10 @@ class RegisterNode(Node):
             self._enqueue((source, target))
 
     def _enqueue(self, job) -> None:
-        if self.config.node.offline:
-            while not self._stop.is_set():
-                try:
-                    self._queue.put(job, timeout=0.1)
-                    return
-                except queue.Full:
-                    continue
-            return
-        while True:  # live: drop the oldest queued job, never the newest
-            try:
-                self._queue.put_nowait(job)
-                return
-            except queue.Full:
-                try:
-                    self._queue.get_nowait()
-                    self.counters["dropped"] += 1
-                except queue.Empty:
-                    pass
+        """Never blocks: offline appends to the unbounded queue; live drops the oldest queued job when full."""
+        dropped = self._queue.put(job)
+        if dropped:
+            self.counters["dropped"] += dropped
 
     def _on_reset(self, request, response):
         self._reset_requested.set()
@@ -290,7 +455,7 @@ class RegisterNode(Node):
         now = time.monotonic()
         recent = [t for t in self._received_at if now - t < 5.0]
         rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
-        ms = self._processing_ms[-20:]
+        ms = list(self._processing_ms)[-20:]
         level = DiagnosticStatus.OK
         if self.counters["rejected"] or self.counters["dropped"] or self.counters["rebuild_failures"]:
             level = DiagnosticStatus.WARN
@@ -302,7 +467,9 @@ class RegisterNode(Node):
                      if config.registration.backend == "hd2reg" else {}),
                   "seed": str(config.registration.seed), "input_rate_hz": f"{rate:.2f}",
                   "processing_ms": f"{(sum(ms) / len(ms)) if ms else 0.0:.1f}",
-                  "queue_depth": str(self._queue.qsize()), "last_error": self.last_error,
+                  "queue_depth": str(self._queue.qsize()), "queue_mb": f"{self._queue.nbytes / 2 ** 20:.1f}",
+                  "queue_peak": str(self._queue.peak), **self._latency_values(), "rss_mb": f"{rss_mb():.0f}",
+                  "last_error": self.last_error,
                   **{k: str(v) for k, v in self.counters.items()},
                   **{f"reject: {k}": str(v) for k, v in sorted(self.reject_reasons.items())},
                   **{f"sync_{k}": str(v) for k, v in self.sync.stats.as_dict().items()}}
@@ -313,13 +480,29 @@ class RegisterNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(msg)
 
+    def _latency_values(self) -> dict[str, str]:
+        def stats(name: str, window) -> dict[str, str]:
+            v = list(window)
+            if not v:
+                return {f"{name}_mean": "n/a", f"{name}_max": "n/a"}
+            return {f"{name}_mean": f"{sum(v) / len(v):.1f}", f"{name}_max": f"{max(v):.1f}"}
+        return {**stats("latency_ms", self._latency_ms), **stats("stamp_latency_ms", self._stamp_latency_ms),
+                "latency_window": str(len(self._latency_ms))}
+
+    def _published(self, job_received: float, stamp_ns: int) -> None:
+        """Worker, right after an output is published: record its latencies (see the module docstring)."""
+        self._latency_ms.append((time.monotonic() - job_received) * 1e3)
+        clock_ns = self.get_clock().now().nanoseconds
+        age_ms = (clock_ns - stamp_ns) * 1e-6
+        if clock_ns > 0 and -1e3 < age_ms < 6e5:  # the stamps live on the node's clock
+            self._stamp_latency_ms.append(age_ms)
+
     # --- worker thread ----------------------------------------------------------------------------------------
     def _work(self) -> None:
         while not self._stop.is_set():
             self._apply_pending_safely()  # also while idle, so a rebuild does not wait for the next cloud
-            try:
-                job = self._queue.get(timeout=0.1)
-            except queue.Empty:
+            job = self._queue.get(timeout=0.1)
+            if job is None:
                 continue
             self._apply_pending_safely()
             t0 = time.perf_counter()
@@ -331,7 +514,12 @@ class RegisterNode(Node):
             except Exception as e:  # a bug must not kill the worker silently: count it and go on
                 self._reject(f"internal error ({type(e).__name__}: {e})")
             self.counters["processed"] += 1
-            self._processing_ms = (self._processing_ms + [(time.perf_counter() - t0) * 1e3])[-50:]
+            self._processing_ms.append((time.perf_counter() - t0) * 1e3)
+            del job
+            # The frame's freed memory goes back to the system instead of staying in fragmented arenas: when the
+            # queue is empty (no frame waits on it) and at least every TRIM_EVERY frames during a backlog.
+            if self._queue.qsize() == 0 or self.counters["processed"] % TRIM_EVERY == 0:
+                trim_malloc()
 
     def _apply_pending_safely(self) -> None:
         try:
@@ -399,7 +587,7 @@ class RegisterNode(Node):
         self._prev = None
         self._frames_since_restart = 0
         self.counters["resets"] += 1
-        self.reject_reasons[why] = self.reject_reasons.get(why, 0) + 1
+        self._count_reason(why)
         self.get_logger().warning(f"odometry restarted: {why}")
 
     def _odometry_step(self, frame: _Frame) -> None:
@@ -421,7 +609,7 @@ class RegisterNode(Node):
         # The odometry cleans the cloud (once) and, built with bridge_sparse=False, rejects a cloud with too few
         # usable points ("too few points (N)") instead of bridging it: the node only publishes poses that some
         # measurement supports.
-        step = self.odometry.add(frame.stamp_ns, frame.xyz)
+        step = self.odometry.add(frame.stamp_ns, _xyz64(frame))
         if step.status == REJECTED:
             self._reject(step.reason)
             return
@@ -434,7 +622,7 @@ class RegisterNode(Node):
 
     def _register_pair(self, source: _Frame, target: _Frame) -> None:
         pre = self.config.preprocess
-        src, tgt = clean_cloud(source.xyz, pre).xyz, clean_cloud(target.xyz, pre).xyz
+        src, tgt = clean_cloud(_xyz64(source), pre).xyz, clean_cloud(_xyz64(target), pre).xyz
         for name, pts in (("source", src), ("target", tgt)):
             if len(pts) < pre.min_points:
                 self._reject(f"too few {name} points ({len(pts)})")
@@ -449,6 +637,7 @@ class RegisterNode(Node):
         msg.child_frame_id = source.frame_id if source.frame_id != target.frame_id else f"{source.frame_id}_source"
         _fill_transform(msg, result.T_target_source)
         self.pub_tf_step.publish(msg)
+        self._published(_job_received((source, target)), source.stamp_ns)
 
     def _publish(self, frame: _Frame, step: OdometryStep) -> None:
         nc = self.config.node
@@ -481,6 +670,7 @@ class RegisterNode(Node):
             tw.angular.x, tw.angular.y, tw.angular.z = map(float, w)
         self._prev = (frame.stamp_ns, T_odom_base)
         self.pub_odom.publish(odom)
+        self._published(frame.received, frame.stamp_ns)
 
         rel = TransformStamped()
         ns_to_stamp(frame.stamp_ns, rel.header.stamp)
@@ -509,6 +699,7 @@ def _fill_transform(msg: TransformStamped, T: np.ndarray) -> None:
 
 
 def main(args: list[str] | None = None) -> int:
+    limit_malloc_arenas()  # before rclpy, the worker and torch start their threads
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     try:

@@ -6,9 +6,15 @@ cloud's header stamp is read from its first 12 CDR bytes, not by decoding the po
 not held in memory. ``--as-fast-as-processed`` publishes the next cloud when the node has answered the previous
 one (or after ``--frame-timeout``, the frame then counts as unanswered); ``--rate R`` keeps the bag's timing
 scaled by R. What the node publishes is written in the same files as ``hd2reg odometry`` (poses, metrics.json
-with the bag's ground truth, trajectory.png). ``--spawn-node`` starts the node itself (offline mode, reliable
-QoS, poses of the LiDAR frame) with its output in ``OUT/register_node.log`` (a file, so a long replay can never
-fill a pipe and stall the node).
+with the bag's ground truth, trajectory.png). ``--spawn-node`` starts the node itself (poses of the LiDAR frame)
+with its output in ``OUT/register_node.log`` (a file, so a long replay can never fill a pipe and stall the node):
+lock-step in offline mode (reliable, keep-all input, nothing dropped); with ``--rate`` as its parameters say (the
+default config: live mode, best-effort input, the oldest queued frame dropped), i.e. as behind a live sensor.
+
+Besides the odometry metrics, metrics.json holds what a live run needs: ``clouds_sent``, ``odometry_received``,
+``answered_pct``, the end-to-end latency at the client (cloud published -> its odometry received:
+``latency_ms_mean``, ``latency_ms_p50``, ``latency_ms_max``) and the node's last ``/diagnostics`` values
+(``node_diagnostics``: its own receive -> publish latency, drops, queue peak, rejects, resets).
 """
 
 from __future__ import annotations
@@ -24,17 +30,23 @@ import numpy as np
 
 
 NODE_LOG = "register_node.log"
+# The node's /diagnostics values kept in metrics.json (``node_diagnostics``) and printed.
+_NODE_DIAG_KEYS = ("received", "processed", "dropped", "rejected", "resets", "queue_peak", "latency_ms_mean",
+                   "latency_ms_max", "processing_ms")
 
 
 def _start_node(params_file: str | None, backend: str, checkpoint: str | None, topic: str,
-                log_path: Path) -> subprocess.Popen:
-    """Start register_node with stdout and stderr written to ``log_path`` (the parent keeps no pipe)."""
+                log_path: Path, offline: bool = True) -> subprocess.Popen:
+    """Start register_node with stdout and stderr written to ``log_path`` (the parent keeps no pipe).
+
+    offline: force ``node.offline`` (reliable, keep-all input); False leaves the mode to the parameters."""
     exe = Path(sys.executable).parent / "register_node"
     args = [str(exe), "--ros-args"]
     if params_file:
         args += ["--params-file", params_file]
-    args += ["-p", "node.offline:=true", "-p", "node.qos_reliability:=reliable", "-p", "node.base_frame:=''",
-             "-p", f"node.input_topic:={topic}", "-p", f"registration.backend:={backend}"]
+    if offline:
+        args += ["-p", "node.offline:=true"]
+    args += ["-p", "node.base_frame:=''", "-p", f"node.input_topic:={topic}", "-p", f"registration.backend:={backend}"]
     if checkpoint:
         args += ["-p", f"hd2reg.checkpoint:={checkpoint}"]
     with open(log_path, "wb") as log:  # the child keeps its own descriptor; ours closes right after the fork
@@ -63,8 +75,11 @@ def _stop_node(node_proc: subprocess.Popen) -> None:
 def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_topic: str = "points",
            odom_topic: str = "odom", rate: float | None = None, frame_timeout: float = 30.0,
            spawn_node: bool = False, params_file: str | None = None, backend: str = "hd2reg",
-           checkpoint: str | None = None, progress: bool = True) -> dict:
+           checkpoint: str | None = None, progress: bool = True, offline: bool | None = None) -> dict:
+    """offline: mode of a spawned node; None = offline for a lock-step replay (``rate`` None), else the node's
+    parameters decide (live by default)."""
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry as OdometryMsg
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
@@ -82,8 +97,11 @@ def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_t
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     node_log = out / NODE_LOG if spawn_node else None
-    node_proc = _start_node(params_file, backend, checkpoint, node_topic, node_log) if spawn_node else None
+    if offline is None:
+        offline = not rate
+    node_proc = _start_node(params_file, backend, checkpoint, node_topic, node_log, offline) if spawn_node else None
     stamps: list[int] = []
+    node_diag: dict[str, str] = {}
     received: dict[int, np.ndarray] = {}
     latency_ms: dict[int, float] = {}
     sent_at: dict[int, float] = {}
@@ -101,6 +119,8 @@ def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_t
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         pub = client.create_publisher(PointCloud2, node_topic, qos)
         client.create_subscription(OdometryMsg, odom_topic, on_odom, 50)
+        client.create_subscription(DiagnosticArray, "/diagnostics", lambda m: node_diag.update(
+            {kv.key: kv.value for st in m.status if "register" in st.name for kv in st.values}), 10)
         deadline = time.monotonic() + 60.0
         while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             if node_proc is not None and node_proc.poll() is not None:
@@ -128,6 +148,12 @@ def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_t
         limit = time.monotonic() + frame_timeout
         while len(received) < len(stamps) and time.monotonic() < limit and rate:
             rclpy.spin_once(client, timeout_sec=0.05)
+            if node_diag.get("queue_depth") == "0" and node_diag.get("processed") == node_diag.get("received") \
+                    and node_diag.get("received") == str(len(stamps)):
+                break  # the node has finished every cloud it received (live mode dropped the rest)
+        diag_until = time.monotonic() + 1.5  # the node's diagnostics after its last output
+        while time.monotonic() < diag_until and spawn_node:
+            rclpy.spin_once(client, timeout_sec=0.05)
         client.destroy_node()
     finally:
         rclpy.try_shutdown()
@@ -144,15 +170,29 @@ def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_t
     if source.gt_poses_lidar is not None:
         gt = source.gt_poses_lidar[kept]
         gt = invert(gt[0]) @ gt
+    lat = np.array([latency_ms[stamps[i]] for i in kept if stamps[i] in latency_ms])
     extra = {"backend": f"register_node ({backend}) over DDS", "input": str(bag), "clouds_sent": len(stamps),
-             "odometry_received": len(kept)}
+             "odometry_received": len(kept), "answered_pct": round(100.0 * len(kept) / len(stamps), 1),
+             "replay": f"rate {rate:g}" if rate else "lock-step",
+             "latency_ms_mean": float(lat.mean()) if len(lat) else None,
+             "latency_ms_p50": float(np.median(lat)) if len(lat) else None,
+             "latency_ms_max": float(lat.max()) if len(lat) else None,
+             "node_diagnostics": {k: node_diag[k] for k in _NODE_DIAG_KEYS if k in node_diag}}
+    if spawn_node:
+        extra["node_mode"] = "offline" if offline else "as configured"
     if node_log is not None:
         extra["node_log"] = str(node_log.resolve())
     metrics = write_odometry_outputs(out, np.array([stamps[i] for i in kept], dtype=np.int64), poses, gt, None,
                                      np.array([latency_ms.get(stamps[i], np.nan) for i in kept]), extra=extra)
     if progress:
         print(format_metrics_table(metrics))
-        print(f"{len(kept)}/{len(stamps)} clouds answered; wrote {out.resolve()}")
+        print(f"{len(kept)}/{len(stamps)} clouds answered ({extra['replay']}); wrote {out.resolve()}")
+        if len(lat):
+            print(f"latency (cloud published -> odometry received): mean {lat.mean():.0f} ms, median "
+                  f"{np.median(lat):.0f} ms, max {lat.max():.0f} ms")
+        nd = extra["node_diagnostics"]
+        if nd:
+            print("node: " + ", ".join(f"{k} {nd[k]}" for k in _NODE_DIAG_KEYS if k in nd))
         if node_log is not None:
             print(f"register_node output: {node_log.resolve()}")
     return metrics

@@ -33,8 +33,9 @@ def oracle_outputs(src, tgt, T_gt, rng, outlier_fraction, noise=0.05, dim=32, ra
     return out_s, out_t
 
 
-def matcher(**hd2reg) -> HD2RegRegistrar:
-    config = Config().with_overrides({f"hd2reg.{k}": v for k, v in hd2reg.items()})
+def matcher(acceptance: dict | None = None, **hd2reg) -> HD2RegRegistrar:
+    config = Config().with_overrides({**{f"hd2reg.{k}": v for k, v in hd2reg.items()},
+                                      **{f"acceptance.{k}": v for k, v in (acceptance or {}).items()}})
     return HD2RegRegistrar(config, model_config=ModelConfig.lidar())
 
 
@@ -181,8 +182,10 @@ def test_a_result_departing_from_the_prior_is_cross_checked_from_the_prior(pair)
     src, tgt, T_gt = pair
     T_bad = transform_from_pose([2.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]) @ T_gt
     fs, ft = oracle_outputs(src, tgt, T_bad, np.random.default_rng(0), outlier_fraction=0.3, radius=0.5)
-    alone = matcher().register_features(src, tgt, fs, ft)
+    alone = matcher(acceptance={"enabled": False}).register_features(src, tgt, fs, ft)
     assert alone.success and rte_m(alone.T_target_source, T_gt) > 1.0
+    # The calibrated acceptance (test_acceptance.py) rejects that wrong pose on its own.
+    assert matcher().register_features(src, tgt, fs, ft).reason.startswith("acceptance: ")
     prior = random_transform(np.random.default_rng(3), max_angle_deg=1.0, max_translation=0.2) @ T_gt
     checked = matcher().register_features(src, tgt, fs, ft, initial_guess=prior)
     assert checked.counts["from_initial_guess"] == 1

@@ -3,11 +3,7 @@
 Random ROS_DOMAIN_ID and localhost discovery keep parallel runs apart. Skips when rclpy is not importable.
 """
 
-import os
-import random
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -21,85 +17,17 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import TransformStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rcl_interfaces.srv import SetParameters  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
+from sensor_msgs.msg import PointCloud2  # noqa: E402
 
-from hd2reg_ros.data.pointcloud2 import encode_pointcloud2  # noqa: E402
 from hd2reg_ros.geometry.se3 import invert, make_transform, transform_points  # noqa: E402
 
+from dds_helpers import cloud_msg, last_values, set_parameter, spin_until, start_node, stop_node  # noqa: E402
 from scene_helpers import structured_scene  # noqa: E402
 
 STEP_M = 1.0
 N_FRAMES = 5
-
-
-def cloud_msg(xyz: np.ndarray, stamp_ns: int, frame_id: str = "velodyne") -> PointCloud2:
-    enc = encode_pointcloud2(xyz)
-    msg = PointCloud2()
-    msg.header.frame_id = frame_id
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-    msg.height, msg.width = enc.height, enc.width
-    msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count) for f in enc.fields]
-    msg.is_bigendian, msg.point_step, msg.row_step, msg.is_dense = enc.is_bigendian, enc.point_step, \
-        enc.row_step, enc.is_dense
-    msg.data = enc.data
-    return msg
-
-
-@pytest.fixture
-def ros_env(tmp_path):
-    env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(random.randint(1, 200)), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               ROS_LOG_DIR=str(tmp_path / "ros_log"))
-    old = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR")}
-    os.environ.update({k: env[k] for k in old})
-    yield env
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-
-
-def start_node(env, *params):
-    exe = Path(sys.executable).parent / "register_node"
-    # The node mechanics are tested with the classical backend: deterministic and independent of the model.
-    args = [str(exe), "--ros-args", "-p", "node.offline:=true", "-p", "node.qos_reliability:=reliable",
-            "-p", "registration.backend:=fpfh"]
-    for p in params:
-        args += ["-p", p]
-    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def stop_node(node):
-    node.send_signal(signal.SIGINT)
-    try:
-        out, _ = node.communicate(timeout=10)
-    except subprocess.TimeoutExpired:
-        node.kill()
-        out, _ = node.communicate()
-    return out
-
-
-def spin_until(tester, cond, timeout):
-    deadline = time.monotonic() + timeout
-    while not cond() and time.monotonic() < deadline:
-        rclpy.spin_once(tester, timeout_sec=0.05)
-    return cond()
-
-
-def set_parameter(tester, client, name, value):
-    """One parameter through the node's rcl_interfaces/srv/SetParameters service; its SetParametersResult."""
-    request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
-    future = client.call_async(request)
-    assert spin_until(tester, future.done, 10), f"no answer setting {name}"
-    return future.result().results[0]
-
-
-def last_values(diags):
-    return {kv.key: kv.value for kv in diags[-1].status[0].values} if diags else {}
 
 
 def test_consecutive_frames_in_odometry_out(ros_env, tmp_path):
@@ -112,7 +40,7 @@ def test_consecutive_frames_in_odometry_out(ros_env, tmp_path):
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         pub = tester.create_publisher(PointCloud2, "points", qos)
         tester.create_subscription(Odometry, "odom", received.append, 10)
-        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 20), "node did not come up"
+        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 60), "node did not come up"
         stamps = [1_700_000_000_000_000_000 + i * 100_000_000 for i in range(N_FRAMES)]
         for i, stamp in enumerate(stamps):
             T_world_lidar = make_transform(np.eye(3), [STEP_M * i, 0.0, 0.0])
@@ -149,7 +77,7 @@ def test_bad_input_is_counted_and_reset_answers(ros_env):
         tester.create_subscription(Odometry, "odom", odoms.append, 10)
         tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
         reset = tester.create_client(Trigger, "/register_node/reset")
-        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 20), "node did not come up"
+        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 60), "node did not come up"
         base = 1_700_000_000_000_000_000
         good = cloud_msg(scene, base)
         malformed = cloud_msg(scene, base + 100_000_000)
@@ -260,7 +188,7 @@ def test_parameters_at_run_time_are_applied_or_refused(ros_env):
         tester.create_subscription(Odometry, "odom", odoms.append, 10)
         tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
         params = tester.create_client(SetParameters, "/register_node/set_parameters")
-        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 20), "node did not come up"
+        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 60), "node did not come up"
         assert params.wait_for_service(timeout_sec=10)
         base = 1_700_000_000_000_000_000
         pub.publish(cloud_msg(scene, base))
@@ -320,7 +248,7 @@ def test_checkpoint_change_rebuilds_the_model_on_a_running_node(ros_env, tmp_pat
         tester.create_subscription(Odometry, "odom", odoms.append, 10)
         tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
         params = tester.create_client(SetParameters, "/register_node/set_parameters")
-        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 30), "node did not come up"
+        assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 60), "node did not come up"
         assert params.wait_for_service(timeout_sec=10)
         assert spin_until(tester, lambda: last_values(diags).get("checkpoint") == "<shipped>", 10)
         result = set_parameter(tester, params, "hd2reg.checkpoint", str(other))

@@ -5,7 +5,6 @@ the worker from the next frame (rebuilding what depends on it) or read-only and 
 what it accepted. The DDS round trip through the service is in test_register_node_dds.py.
 """
 
-import random
 import time
 
 import numpy as np
@@ -26,24 +25,8 @@ BASE_NS = 1_700_000_000_000_000_000
 
 
 @pytest.fixture
-def ros(tmp_path, monkeypatch):
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.randint(1, 200)))
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
-    rclpy.init()
-    nodes = []
-
-    def make(**params):
-        params = {"registration.backend": "fpfh", "node.offline": True, **params}
-        node = rn.RegisterNode(parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
-        nodes.append(node)
-        return node
-
-    yield make
-    for node in nodes:
-        node.stop()
-        node.destroy_node()
-    rclpy.shutdown()
+def ros(node_factory):
+    return node_factory
 
 
 def set_param(node, name, value):
@@ -101,7 +84,11 @@ def test_preprocess_key_applies_from_the_next_frame_and_each_cloud_is_cleaned_on
         calls.append(len(xyz))
         return _clean(xyz, config, rng)
 
-    import hd2reg_ros.odometry as odometry_module
+    import importlib
+
+    from hd2reg_ros.odometry import Odometry
+
+    odometry_module = importlib.import_module(Odometry.__module__)  # the module that calls clean_cloud
 
     monkeypatch.setattr(odometry_module, "clean_cloud", counting)
     monkeypatch.setattr(rn, "clean_cloud", counting)
@@ -219,7 +206,8 @@ def test_checkpoint_change_rebuilds_the_registrar_in_the_worker(ros, tmp_path, m
 
 def test_every_node_key_is_read_by_the_node(ros, monkeypatch):
     """The node.* half of test_config_keys.py: trace the schema reads while a consecutive-mode node starts,
-    registers two clouds and publishes diagnostics, and while a pair-mode node starts and registers one pair."""
+    registers two clouds and publishes diagnostics, while a pair-mode node starts and registers one pair, and
+    while a live-mode node starts (node.queue_size bounds the live work queue only)."""
     from config_trace import trace_reads
 
     reads = trace_reads(monkeypatch)
@@ -232,5 +220,6 @@ def test_every_node_key_is_read_by_the_node(ros, monkeypatch):
     pair = ros(**{"node.mode": "pair"})
     pair._enqueue((frame(2, scene), frame(2, scene)))
     assert wait_for(lambda: pair.counters["processed"] == 1)
+    ros(**{"node.offline": False})
     keys = {k for k in flatten(Config()) if k.startswith("node.")}
     assert keys - reads == set(), f"node keys the node never reads: {sorted(keys - reads)}"

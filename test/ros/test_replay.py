@@ -3,8 +3,6 @@ register_node gives one odometry message per cloud and the same poses as the off
 node's output goes to OUT/register_node.log."""
 
 import json
-import os
-import random
 
 import numpy as np
 import pytest
@@ -15,14 +13,6 @@ from hd2reg_ros.cli import main  # noqa: E402
 from hd2reg_ros.data.pose_files import read_tum_poses  # noqa: E402
 
 FRAMES = 6
-
-
-@pytest.fixture
-def ros_env(tmp_path, monkeypatch):
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.randint(1, 200)))
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
-    return dict(os.environ)
 
 
 def test_replay_matches_offline_odometry(tmp_path, ros_env, capsys):

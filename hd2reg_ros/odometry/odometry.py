@@ -1,0 +1,277 @@
+"""The tracker: consecutive frames -> poses, by header stamps, through the motion model and the one gate.
+
+``Odometry(registrar, config).add(stamp_ns, xyz) -> OdometryStep``. Each frame is registered onto the *anchor*,
+the last accepted frame (its prepared features are reused, never recomputed). Every number that depends on time
+comes from :mod:`.motion_model` (prediction, limits, tolerances, bridging horizon, all from the stamps), and
+every result passes :func:`.gate.judge`:
+
+- accepted (``ok``): inside the absolute limits and within the tolerance of the prediction (translation and
+  rotation); the frame becomes the anchor and its motion the new twist;
+- a *large correction* (inside the limits, beyond the tolerance, e.g. after a gap or after bridging; and any
+  result more than ``max_bridge_sec`` after the anchor, where the prediction is too old to vouch for it): the frame
+  is published with its *predicted* pose as ``bridged`` (``lost`` past the horizon) and kept as the candidate;
+  the next frame with points cross-checks it (below) and is published ``ok`` from the candidate when the check
+  passes;
+- rejected (failed, beyond the limits, or a large correction the cross-check refuted): bridged by the prediction
+  while the time since the anchor is within ``max_bridge_sec``; past it the frame is ``lost`` and re-anchors at
+  its predicted pose (re-localised: registration resumes from it; the twist is kept, its age widens the next
+  tolerance). A rejected result is never published as ``ok``.
+
+The cross-check of a large correction C = T_anchor_candidate: the next frame is registered onto the anchor (D,
+its ordinary registration) and onto the candidate frame (M); C is confirmed when D = C M within three
+registrations' noise (:func:`.gate.closure`). Chosen over re-running the registrar with the prediction as initial
+guess because that is no independent evidence here: the HD2Reg registrar already refines from the prior when its
+result departs from it and keeps the better-supported pose (a re-run returns the same answer, RANSAC is seeded),
+and a local refinement started from a prediction that is off by the very correction being judged converges to
+the prediction's basin, so it would refute correct corrections and confirm nothing. Chosen over checking only
+that the next step agrees with the velocity the candidate implies because after a gap that velocity spreads the
+candidate's error over the whole gap (a 5 m error after a 2 s hole predicts the next 0.1 s only 0.25 m off). The
+triangle uses two new registrations of two different pairs, one of them not involving the candidate's pair at
+all; a wrong C would need D to be wrong in exactly the same way. Its costs: one extra registration per large
+correction and one frame of latency, during which the candidate frame carries the prediction, not the result.
+The first motion after ``init`` has no twist to predict from and is judged on the absolute limits alone.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from ..config import Config
+from ..geometry.se3 import invert
+from ..registration.preprocess import clean_cloud
+from ..registration.result import RegistrationResult
+from . import gate
+from .motion_model import MotionModel, deviation
+
+
+class PreparedRegistrar(Protocol):
+    def prepare(self, xyz: np.ndarray) -> Any: ...
+
+    def register_prepared(self, source: Any, target: Any,
+                          initial_guess: np.ndarray | None = None) -> RegistrationResult: ...
+
+
+# Status values of an OdometryStep, from most to least trustworthy.
+INIT, OK, BRIDGED, LOST, REJECTED = "init", "ok", "bridged", "lost", "rejected"
+
+
+@dataclass
+class OdometryStep:
+    stamp_ns: int
+    status: str  # init | ok | bridged | lost | rejected (REJECTED: no pose at all, T_world_frame is None)
+    T_world_frame: np.ndarray | None  # (4, 4) pose of this frame in the odometry frame (first frame = identity)
+    T_prev_curr: np.ndarray | None  # (4, 4) motion from the previous output frame to this one
+    reason: str = ""
+    result: RegistrationResult | None = None
+    processing_ms: float = 0.0
+    anchor_stamp_ns: int | None = None  # ok: the frame this pose was measured from; else the anchor predicted from
+
+
+@dataclass
+class _Anchor:
+    stamp_ns: int
+    prepared: Any
+    T_world: np.ndarray
+
+
+@dataclass
+class _Candidate:
+    """A large correction waiting for the next frame's cross-check."""
+
+    stamp_ns: int
+    prepared: Any
+    T_anchor_frame: np.ndarray
+    result: RegistrationResult
+
+
+class Odometry:
+    """Frame-to-frame odometry over any registrar with ``prepare`` / ``register_prepared``."""
+
+    def __init__(self, registrar: PreparedRegistrar, config: Config | None = None, bridge_sparse: bool = True):
+        """bridge_sparse: a frame with fewer than ``preprocess.min_points`` points after cleaning is bridged by
+        the prediction (True, the CLI: every frame gets a pose) or REJECTED without a pose and without touching
+        the odometry's state (False, the node: it publishes only poses that some measurement supports)."""
+        self.registrar = registrar
+        self.config = config or Config()
+        self.bridge_sparse = bridge_sparse
+        self.motion = MotionModel()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state; the next frame becomes the new origin."""
+        self._anchor: _Anchor | None = None
+        self._candidate: _Candidate | None = None
+        self.motion.reset()
+        self._last_pose: np.ndarray | None = None
+        self._last_stamp: int | None = None
+        self._index = 0  # frames after the origin (diagnostics only: no limit or tolerance counts frames)
+        self._bridged = 0  # consecutive frames published without an accepted measurement (diagnostics only)
+        self._rng = np.random.default_rng(self.config.registration.seed)
+
+    def reseed(self, seed: int) -> None:
+        """Re-seed the cleaning cap's generator (``preprocess.max_points``) without restarting the trajectory."""
+        self._rng = np.random.default_rng(seed)
+
+    def add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
+        """Register one frame. xyz: (N, 3) sensor frame. Never raises for bad clouds; returns a status instead."""
+        t0 = time.perf_counter()
+        step = self._add(int(stamp_ns), xyz)
+        step.processing_ms = (time.perf_counter() - t0) * 1e3
+        return step
+
+    def _add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
+        if self._last_stamp is not None and stamp_ns <= self._last_stamp:
+            return OdometryStep(stamp_ns, REJECTED, None, None,
+                                f"stamp {stamp_ns} not after the previous frame's {self._last_stamp}")
+        try:
+            cloud = clean_cloud(xyz, self.config.preprocess, self._rng)
+        except ValueError as e:
+            return OdometryStep(stamp_ns, REJECTED, None, None, str(e))
+        too_few = cloud.n_points < self.config.preprocess.min_points
+        if self._anchor is None:
+            if too_few:
+                return OdometryStep(stamp_ns, REJECTED, None, None,
+                                    f"too few points ({cloud.n_points}) to start the odometry")
+            self._last_stamp = stamp_ns
+            self._anchor = _Anchor(stamp_ns, self.registrar.prepare(cloud.xyz), np.eye(4))
+            self._last_pose = np.eye(4)
+            return OdometryStep(stamp_ns, INIT, np.eye(4), np.eye(4))
+        if too_few and not self.bridge_sparse:
+            return OdometryStep(stamp_ns, REJECTED, None, None, f"too few points ({cloud.n_points})")
+
+        c = self.config.odometry
+        self._last_stamp = stamp_ns
+        self._index += 1
+        anchor = self._anchor
+        dt = (stamp_ns - anchor.stamp_ns) * 1e-9
+        predicted = self.motion.predict(dt)  # T_anchor_frame
+        if too_few:  # the candidate, if any, waits for a frame with points
+            return self._bridge(stamp_ns, predicted, dt, f"too few points ({cloud.n_points})", None, None)
+
+        prepared = self.registrar.prepare(cloud.xyz)
+        result = self.registrar.register_prepared(prepared, anchor.prepared,
+                                                  predicted if c.use_prior_as_initial_guess else None)
+        tol = self.motion.tolerance(c, anchor.stamp_ns, dt)
+        refuted = ""
+        if self._candidate is not None:
+            cand, self._candidate = self._candidate, None
+            step = self._cross_check(stamp_ns, prepared, cand, result, dt)
+            if isinstance(step, OdometryStep):
+                return step
+            refuted = f"large correction at {cand.stamp_ns} not confirmed: {step}; "
+
+        verdict = gate.judge(result, predicted, tol)
+        if verdict.kind == gate.ACCEPT and not self.motion.within_horizon(c, dt):
+            verdict = gate.Verdict(gate.LARGE, f"{dt:.2f} s after the last accepted frame, beyond max_bridge_sec: "
+                                               f"the prediction cannot vouch for it")
+        if verdict.kind == gate.ACCEPT:
+            return self._accept(stamp_ns, prepared, result.T_target_source, anchor.stamp_ns, result, refuted)
+        if verdict.kind == gate.LARGE:
+            self._candidate = _Candidate(stamp_ns, prepared, result.T_target_source, result)
+            return self._bridge(stamp_ns, predicted, dt,
+                                f"{refuted}large correction, {verdict.reason}: awaiting the next frame's "
+                                f"cross-check", result, None)
+        return self._bridge(stamp_ns, predicted, dt, refuted + verdict.reason, result, prepared)
+
+    def _cross_check(self, stamp_ns: int, prepared: Any, cand: _Candidate, direct: RegistrationResult,
+                     dt: float) -> OdometryStep | str:
+        """Confirm the candidate with this frame: returns the ``ok`` step, or why the candidate is refuted."""
+        c = self.config.odometry
+        dt_cand = (cand.stamp_ns - self._anchor.stamp_ns) * 1e-9
+        dt_on = (stamp_ns - cand.stamp_ns) * 1e-9
+        guess = self.motion.predict(dt_on, self.motion.twist_of(cand.T_anchor_frame, dt_cand))
+        onward = self.registrar.register_prepared(prepared, cand.prepared,
+                                                  guess if c.use_prior_as_initial_guess else None)
+        why = gate.closure(c, cand.T_anchor_frame, direct, onward)
+        if why:
+            return why
+        T_on = onward.T_target_source
+        why = gate.limits(T_on, self.motion.tolerance(c, cand.stamp_ns, dt_on)) or \
+            gate.limits(cand.T_anchor_frame @ T_on, self.motion.tolerance(c, self._anchor.stamp_ns, dt))
+        if why:
+            return why
+        dev_m, dev_deg = deviation(cand.T_anchor_frame, self.motion.predict(dt_cand))
+        pose = self._anchor.T_world @ cand.T_anchor_frame @ T_on
+        step = OdometryStep(stamp_ns, OK, pose, invert(self._last_pose) @ pose,
+                            f"confirmed the large correction at {cand.stamp_ns} ({dev_m:.2f} m / {dev_deg:.1f} deg "
+                            f"from the prediction): anchor -> it -> this frame closes", onward, 0.0,
+                            self._anchor.stamp_ns)
+        self.motion.update(T_on, cand.stamp_ns, stamp_ns)
+        self._set_anchor(stamp_ns, prepared, pose)
+        return step
+
+    def _accept(self, stamp_ns: int, prepared: Any, T: np.ndarray, anchor_ns: int, result: RegistrationResult,
+                reason: str) -> OdometryStep:
+        pose = self._anchor.T_world @ T
+        step = OdometryStep(stamp_ns, OK, pose, invert(self._last_pose) @ pose, reason.rstrip("; "), result, 0.0,
+                            anchor_ns)
+        self.motion.update(T, anchor_ns, stamp_ns)
+        self._set_anchor(stamp_ns, prepared, pose)
+        return step
+
+    def _set_anchor(self, stamp_ns: int, prepared: Any, pose: np.ndarray) -> None:
+        self._anchor = _Anchor(stamp_ns, prepared, pose)
+        self._candidate = None
+        self._last_pose = pose
+        self._bridged = 0
+
+    def _bridge(self, stamp_ns: int, predicted: np.ndarray, dt: float, reason: str,
+                result: RegistrationResult | None, prepared: Any) -> OdometryStep:
+        """Publish the prediction: ``bridged`` within the horizon; past it ``lost``, and a frame with points (and
+        no candidate of its own) re-anchors there at its predicted pose."""
+        anchor_ns = self._anchor.stamp_ns
+        pose = self._anchor.T_world @ predicted
+        rel = invert(self._last_pose) @ pose
+        self._last_pose = pose
+        self._bridged += 1
+        if self.motion.within_horizon(self.config.odometry, dt):
+            return OdometryStep(stamp_ns, BRIDGED, pose, rel, reason, result, 0.0, anchor_ns)
+        reason = f"{reason} ({dt:.2f} s without an accepted measurement, beyond max_bridge_sec)"
+        if prepared is not None:
+            self._set_anchor(stamp_ns, prepared, pose)
+        return OdometryStep(stamp_ns, LOST, pose, rel, reason, result, 0.0, anchor_ns)
+
+
+@dataclass
+class SequenceRun:
+    """What ``run_sequence`` collected: one entry per input frame that got a pose."""
+
+    stamps_ns: np.ndarray  # (M,) int64
+    poses: np.ndarray  # (M, 4, 4) T_world_frame
+    frame_ms: np.ndarray  # (M,)
+    statuses: list[str]
+    kept: np.ndarray  # (M,) indices into the input frames
+    rejected: list[tuple[int, str]]  # (input index, reason) of frames without a pose
+
+    def status_counts(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for s in self.statuses:
+            counts[s] = counts.get(s, 0) + 1
+        if self.rejected:
+            counts[REJECTED] = len(self.rejected)
+        return counts
+
+
+def run_sequence(odometry: Odometry, frames, total: int | None = None, progress: bool = True) -> SequenceRun:
+    """Feed ``(stamp_ns, xyz)`` frames through ``odometry`` with a tqdm bar; nothing is dropped silently."""
+    from tqdm import tqdm
+
+    stamps, poses, times, statuses, kept, rejected = [], [], [], [], [], []
+    bar = tqdm(frames, total=total, disable=not progress, unit="frame", desc="odometry")
+    for i, (stamp_ns, xyz) in enumerate(bar):
+        step = odometry.add(stamp_ns, xyz)
+        if step.T_world_frame is None:
+            rejected.append((i, step.reason))
+            continue
+        stamps.append(step.stamp_ns)
+        poses.append(step.T_world_frame)
+        times.append(step.processing_ms)
+        statuses.append(step.status)
+        kept.append(i)
+        bar.set_postfix(status=step.status, ms=f"{step.processing_ms:.0f}")
+    return SequenceRun(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4),
+                       np.array(times), statuses, np.array(kept, dtype=np.int64), rejected)

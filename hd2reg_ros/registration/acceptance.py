@@ -1,0 +1,171 @@
+"""Calibrated acceptance: does a registration result's own evidence say its pose is right?
+
+Both backends always return *a* transform; RANSAC on descriptors of an unseen domain (an indoor fragment, a sparse
+sensor) still finds a hypothesis. ``success`` must mean the pose is right (< 5 deg and < 2 m), so every result
+past the backend's own checks (too few points, coarse support, degeneracy) is judged here from an
+:class:`Evidence` record that both backends fill in the same way:
+
+- geometry after the final alignment, on the backend's voxelised clouds (0.3 m): ``overlap`` (fraction of source
+  points with a target point within the gate of two voxels), ``overlap_rmse`` (RMSE of those distances [m]),
+  ``structure_overlap`` (the same fraction over the source points on non-horizontal surfaces — walls, poles,
+  trunks — whose normal, rotated into the target frame, has |n_z| < 0.7: the ground overlaps under almost any
+  yaw, the structure does not), ``normal_agreement`` (fraction of overlapping points whose normal agrees with
+  the target's within 30 deg);
+- the stages: ``coarse_inliers`` / ``coarse_inlier_ratio`` (RANSAC inliers, and per putative match),
+  ``fine_inliers`` / ``fine_inlier_ratio`` (HD2Reg: local F^L matches within the gate after the final
+  transform, and per local match; FPFH: ICP correspondences and ICP fitness), ``coarse_final_deg`` /
+  ``coarse_final_m`` (how far the refinement moved the coarse transform);
+- HD2Reg's scores: ``inlier_overlap_score`` and ``inlier_saliency`` (mean O and S^H over both ends of the coarse
+  inliers; NaN for FPFH).
+
+:func:`accept` compares it with the thresholds of ``config.acceptance`` (per backend where the evidence differs)
+and returns '' or the reason, e.g. ``"acceptance: structure overlap 0.08 < 0.6"``. The thresholds were chosen by
+``scripts/calibrate_acceptance.py`` on held-out correct and wrong results; docs/ACCEPTANCE.md holds the
+false-accept / false-reject rates they give. Shipped: structure overlap >= 0.6 and normal agreement >= 0.6 for
+both backends (the alignment's own geometry; the stage tests are there, off). A threshold of 0 switches its test
+off; evidence that a backend does not produce (NaN) is not tested.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..geometry.se3 import invert, rotation_angle_deg
+
+STRUCTURE_MAX_ABS_NZ = 0.7  # |n_z| below this (in the target frame): a non-horizontal surface
+NORMAL_AGREEMENT_COS = math.cos(math.radians(30.0))
+
+_NAN = float("nan")
+
+
+@dataclass
+class Evidence:
+    """What a registration result says about itself (see the module docstring). NaN = not produced."""
+
+    backend: str = ""
+    source_points: int = 0
+    overlap: float = _NAN
+    overlap_rmse: float = _NAN
+    structure_points: int = 0
+    structure_overlap: float = _NAN
+    normal_agreement: float = _NAN
+    coarse_inliers: int = 0
+    coarse_inlier_ratio: float = _NAN
+    fine_inliers: int = 0
+    fine_inlier_ratio: float = _NAN
+    coarse_final_deg: float = _NAN
+    coarse_final_m: float = _NAN
+    inlier_overlap_score: float = _NAN
+    inlier_saliency: float = _NAN
+
+    def as_dict(self) -> dict:
+        return {k: (round(v, 6) if isinstance(v, float) and math.isfinite(v) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Evidence":
+        fields = cls.__dataclass_fields__
+        return cls(**{k: (_NAN if v is None and fields[k].type == "float" else v)
+                      for k, v in data.items() if k in fields})
+
+
+@dataclass
+class Alignment:
+    """The geometric part of the evidence and the arrays the degeneracy check reuses."""
+
+    overlap_mask: np.ndarray  # (N,) bool: source point within the gate
+    nn: np.ndarray  # (N,) index of the nearest target point (len(target) where outside the gate)
+    dist: np.ndarray  # (N,) distance (inf outside the gate)
+    overlap: float
+    overlap_rmse: float
+    structure_points: int
+    structure_overlap: float
+    normal_agreement: float
+
+
+def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np.ndarray,
+                       source_normals: np.ndarray | None, R: np.ndarray, workers: int = 1) -> Alignment:
+    """Overlap figures of an alignment.
+
+    tree: cKDTree of the (M, 3) target points; warped: (N, 3) source points already in the target frame; gate [m];
+    target_normals (M, 3); source_normals (N, 3) in the source frame (None: structure and normal figures NaN);
+    R (3, 3) the rotation of the alignment (turns source normals into the target frame).
+    """
+    n = len(warped)
+    dist, nn = tree.query(warped, distance_upper_bound=gate, workers=workers)
+    inside = np.isfinite(dist)
+    overlap = float(inside.mean()) if n else 0.0
+    rmse = float(np.sqrt(np.mean(dist[inside] ** 2))) if inside.any() else _NAN
+    structure_points, structure_overlap, agreement = 0, _NAN, _NAN
+    if source_normals is not None and n:
+        rotated = np.asarray(source_normals) @ np.asarray(R).T
+        structure = np.abs(rotated[:, 2]) < STRUCTURE_MAX_ABS_NZ
+        structure_points = int(structure.sum())
+        structure_overlap = float(inside[structure].mean()) if structure_points else 0.0
+        if inside.any():
+            cos = np.abs(np.einsum("ij,ij->i", rotated[inside], target_normals[nn[inside]]))
+            agreement = float(np.mean(cos > NORMAL_AGREEMENT_COS))
+    return Alignment(inside, nn, dist, overlap, rmse, structure_points, structure_overlap, agreement)
+
+
+def transform_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(rotation deg, translation m) of inv(T_a) @ T_b: how far T_b departs from T_a."""
+    delta = invert(np.asarray(T_a, dtype=np.float64)) @ np.asarray(T_b, dtype=np.float64)
+    return float(rotation_angle_deg(delta[:3, :3])), float(np.linalg.norm(delta[:3, 3]))
+
+
+# (evidence field, kind, label): kind "min" fails below the threshold, "max" above it. Order = order of the tests
+# (the geometry of the alignment first: it is what the calibration found to separate right from wrong poses).
+TESTS: tuple[tuple[str, str, str], ...] = (
+    ("structure_overlap", "min", "structure overlap"),
+    ("normal_agreement", "min", "normal agreement"),
+    ("overlap", "min", "overlap"),
+    ("overlap_rmse", "max", "overlap RMSE"),
+    ("coarse_inliers", "min", "coarse inliers"),
+    ("coarse_inlier_ratio", "min", "coarse inlier ratio"),
+    ("fine_inlier_ratio", "min", "fine inlier ratio"),
+    ("coarse_final_deg", "max", "coarse-to-final rotation"),
+    ("coarse_final_m", "max", "coarse-to-final translation"),
+    ("inlier_overlap_score", "min", "inlier overlap score"),
+)
+
+
+def thresholds(config, backend: str) -> dict[str, float]:
+    """``{evidence field: threshold}`` of ``config.acceptance`` for a backend (0 = test off). Every key of the
+    section is read, whichever backend asks."""
+    section = config.acceptance
+    values = {name: getattr(section, name) for name in type(section).model_fields}
+    prefix = f"{backend}_"
+    out = {}
+    for key, value in values.items():
+        if key.startswith(prefix):
+            field = key[len(prefix):]
+            for suffix_field, kind, _ in TESTS:
+                if field in (f"min_{suffix_field}", f"max_{suffix_field}"):
+                    out[suffix_field] = float(value)
+    return out
+
+
+def accept(evidence: Evidence, config, backend: str | None = None) -> str:
+    """'' when the evidence passes every enabled test of ``config.acceptance``, else the first failed test, e.g.
+    ``"acceptance: overlap 0.08 < 0.25"``. ``backend`` defaults to ``evidence.backend``."""
+    section = config.acceptance
+    limits = thresholds(config, backend or evidence.backend)
+    if not section.enabled:
+        return ""
+    for field, kind, label in TESTS:
+        limit = limits.get(field, 0.0)
+        value = float(getattr(evidence, field))
+        if not limit or not math.isfinite(value):
+            continue
+        if kind == "min" and value < limit:
+            return f"acceptance: {label} {_fmt(value)} < {_fmt(limit)}"
+        if kind == "max" and value > limit:
+            return f"acceptance: {label} {_fmt(value)} > {_fmt(limit)}"
+    return ""
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) >= 1 else f"{x:.3g}"

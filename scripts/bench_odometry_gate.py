@@ -1,0 +1,125 @@
+#!/usr/bin/env python3
+"""Does the odometry's gate keep its promise on data it has not seen? The real pipeline (shipped HD2Reg model,
+default configuration) over the held-out synthetic sequences (hd2reg_ros.eval.benchmark.HELD_OUT: seeds 990
+urban, 991 suburban flat ground), fed four ways:
+
+- every frame (10 Hz), every 5th frame (0.5 s), every 10th frame (1 s: a node answering a 10 Hz sensor at ~1 Hz),
+- frames dropped at random (30 %) plus a 2 s hole in the middle.
+
+Prints per sequence and feed: accepted bad steps (``ok`` steps whose measured motion, from the frame it was
+measured from, is > 0.5 m or > 2 deg off the ground truth), the worst ``ok`` step, status counts, drift
+(KITTI devkit via hd2reg_ros.eval.odometry_report), ATE and ms per frame; writes ``WORK/summary.json``.
+
+    .venv/bin/python scripts/bench_odometry_gate.py [--frames 100] [--work /tmp/bench_odometry_gate]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hd2reg_ros.config import Config
+from hd2reg_ros.data.kitti import KittiSequence
+from hd2reg_ros.data.synthetic.world import generate_sequence
+from hd2reg_ros.eval.benchmark import HELD_OUT
+from hd2reg_ros.eval.odometry_report import write_odometry_outputs
+from hd2reg_ros.geometry.se3 import invert, rre_deg, rte_m
+from hd2reg_ros.odometry import OK, Odometry
+from hd2reg_ros.registration.factory import make_registrar
+
+BAD_M, BAD_DEG = 0.5, 2.0
+
+
+def feeds(n: int, seed: int) -> dict[str, list[int]]:
+    rng = np.random.default_rng(seed)
+    hole = set(range(n // 2 - 10, n // 2 + 10))  # 20 frames: 2 s at 10 Hz
+    dropped = [i for i in range(n) if i == 0 or (i not in hole and rng.random() > 0.3)]
+    return {"every 5th": list(range(0, n, 5)), "every 10th": list(range(0, n, 10)), "drops + 2 s hole": dropped,
+            "every frame": list(range(n))}
+
+
+def run_feed(seq: KittiSequence, idx: list[int], registrar, config: Config, out: Path) -> dict:
+    odom = Odometry(registrar, config)
+    steps, used = [], []
+    for i in idx:
+        step = odom.add(int(seq.times_ns[i]), seq.scan(i)[0])
+        if step.T_world_frame is not None:
+            steps.append(step)
+            used.append(i)
+    gt_all = seq.poses_lidar
+    by_stamp = {s.stamp_ns: (k, s) for k, s in enumerate(steps)}
+    errors, bad = [], []
+    for k, s in enumerate(steps):
+        if s.status != OK:
+            continue
+        a, anchor = by_stamp[s.anchor_stamp_ns]
+        est = invert(anchor.T_world_frame) @ s.T_world_frame
+        gt = invert(gt_all[used[a]]) @ gt_all[used[k]]
+        e = (rte_m(est, gt), rre_deg(est, gt))
+        errors.append(e)
+        if e[0] > BAD_M or e[1] > BAD_DEG:
+            bad.append({"frame": used[k], "from": used[a], "err_m": e[0], "err_deg": e[1], "reason": s.reason})
+    counts: dict[str, int] = {}
+    for s in steps:
+        counts[s.status] = counts.get(s.status, 0) + 1
+    if len(used) < len(idx):
+        counts["rejected"] = len(idx) - len(used)
+    poses = np.array([s.T_world_frame for s in steps])
+    gt = invert(gt_all[used[0]]) @ gt_all[used]
+    m = write_odometry_outputs(out, np.array([s.stamp_ns for s in steps]), poses, gt, seq.Tr,
+                               np.array([s.processing_ms for s in steps]))
+    return {"frames": len(idx), "accepted_bad_steps": len(bad), "bad": bad, "status_counts": counts,
+            "worst_ok_m": max((e[0] for e in errors), default=0.0),
+            "worst_ok_deg": max((e[1] for e in errors), default=0.0),
+            "drift_t_pct": m.get("drift_t_pct"), "drift_r_deg_per_100m": m.get("drift_r_deg_per_100m"),
+            "drift_lengths_m": m.get("drift_lengths_m"), "ate_m": m.get("ate_m"), "mean_ms": m.get("mean_ms"),
+            "reasons": sorted({s.reason.split(":")[0][:80] for s in steps if s.reason})}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--work", default="/tmp/bench_odometry_gate")
+    p.add_argument("--feeds", nargs="*", help="subset of the feeds (default: all)")
+    p.add_argument("--seeds", nargs="*", type=int, help="subset of the HELD_OUT seeds (default: all)")
+    args = p.parse_args()
+    work = Path(args.work)
+    config = Config()
+    registrar = make_registrar(config)
+    summary = {"config": config.odometry.model_dump(), "frames": args.frames, "sequences": {}}
+    for k, (seed, style, flat) in enumerate(HELD_OUT):
+        if args.seeds and seed not in args.seeds:
+            continue
+        seq_dir = work / "kitti" / "sequences" / f"{k:02d}"
+        if not (seq_dir / "times.txt").exists() or len(list((seq_dir / "velodyne").glob("*.bin"))) != args.frames:
+            generate_sequence(work / "kitti", frames=args.frames, seed=seed, sequence=f"{k:02d}", sensor="hdl64",
+                              style=style, flat_ground=flat, progress=False)
+        seq = KittiSequence(seq_dir)
+        label = f"seed {seed} ({style}{', flat' if flat else ''})"
+        for name, idx in feeds(len(seq), seed).items():
+            if args.feeds and name not in args.feeds:
+                continue
+            t0 = time.perf_counter()
+            r = run_feed(seq, idx, registrar, config, work / "out" / f"{k:02d}" / name.replace(" ", "_"))
+            summary["sequences"].setdefault(label, {})[name] = r
+            print(f"{label} | {name:17s} | frames {r['frames']:3d} | accepted bad steps {r['accepted_bad_steps']} "
+                  f"| worst ok {r['worst_ok_m']:.3f} m / {r['worst_ok_deg']:.3f} deg | {r['status_counts']} | "
+                  f"drift {r['drift_t_pct']:.2f} % / {r['drift_r_deg_per_100m']:.2f} deg/100m "
+                  f"({r['drift_lengths_m'][0]}-{r['drift_lengths_m'][-1]} m) | ATE {r['ate_m']:.3f} m | "
+                  f"{r['mean_ms']:.0f} ms/frame | {time.perf_counter() - t0:.0f} s", flush=True)
+            for b in r["bad"]:
+                print(f"    BAD frame {b['frame']} from {b['from']}: {b['err_m']:.2f} m / {b['err_deg']:.2f} deg "
+                      f"({b['reason']})", flush=True)
+            for reason in r["reasons"]:
+                print(f"    reason: {reason}", flush=True)
+    out_name = "summary.json" if not (args.seeds or args.feeds) else "summary_partial.json"
+    (work / out_name).write_text(json.dumps(summary, indent=1, default=float) + "\n", encoding="utf-8")
+    print(f"wrote {work / out_name}")
+
+
+if __name__ == "__main__":
+    main()

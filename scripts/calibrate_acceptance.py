@@ -1,0 +1,479 @@
+"""Calibrate the acceptance thresholds (``config.acceptance``) on held-out correct and wrong registration results,
+and report the false-accept / false-reject rates they give -> docs/ACCEPTANCE.md (+ a scatter PNG).
+
+Held-out data, on seeds used neither for training (100-159) nor validation (900-903) nor the benchmark (990-995):
+calibration worlds 960-967 (thresholds are chosen here) and report worlds 970-977 (rates reported, never tuned
+on), sensors hdl64 / vlp32 / vlp16 and styles urban / suburban / road in turn. Per world:
+
+- ``kitti``: KITTI-protocol pairs (~10 m apart, ``eval.pair_protocol.kitti_pair_indices``) — mostly right;
+- ``hard``: pairs 20-40 m apart — right or wrong, labelled by the ground truth;
+- ``cross``: a scan of this world against a scan of the next world — wrong by construction (any success is a
+  false accept);
+- ``real`` (with ``--real-data DIR``, the shared real scans): the 3DMatch fragments 4 -> 0 (indoor, outside the
+  LiDAR model's domain), KITTI 00 frames 1 -> 0, KITTI raw 0002 consecutive frames, the fast_gicp Velodyne pair,
+  labelled by their reference transforms, and cross-dataset pairs (wrong by construction). Few, so they join the
+  calibration set and are reported on their own line.
+
+A result is *wrong* when its error is >= 5 deg or >= 2 m (issue 12), *right* otherwise. Each pair is registered
+once per backend with ``acceptance.enabled: false``; its evidence, the backend's own failure reason (too few
+points, coarse support, ICP fitness, degeneracy) and its errors are cached in ``--work/evidence.json``, so the
+threshold choice re-runs in seconds (``--from-cache``). Success = the backend's own checks pass and
+``acceptance.accept(evidence, config)`` is '' — exactly what the registrars do.
+
+Threshold choice (per backend, calibration split): for every test of ``acceptance.TESTS`` the loosest threshold
+that keeps ``--margin`` inside every right KITTI-protocol and real result (so 100 % of them are accepted on the
+calibration seeds); then, greedily, the fewest such tests that reject every wrong result, drawn first from the
+evidence of the alignment itself (``GEOMETRY``: structure overlap, normal agreement, overlap, RMSE — the same for
+both backends and independent of the descriptors) and from the stage evidence (inlier counts, coarse-to-final
+change, scores) only when the geometry leaves a wrong result accepted. The stage evidence separates well on the
+calibration seeds too, but it is tied to one model and one RANSAC (a right sparse-sensor pair can have 37 coarse
+inliers), so it is the fallback. The table is then
+computed for the thresholds in the schema (``Config().acceptance``, i.e. what ships; ``--config`` for others).
+
+    .venv/bin/python scripts/calibrate_acceptance.py --real-data ../shared/data/real --work results/acceptance
+    .venv/bin/python scripts/calibrate_acceptance.py --work results/acceptance --from-cache   # re-choose only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hd2reg_ros.config import Config, load_config
+from hd2reg_ros.data.synthetic.world import SyntheticWorld
+from hd2reg_ros.eval.pair_protocol import kitti_pair_indices
+from hd2reg_ros.eval.registration_metrics import pair_errors
+from hd2reg_ros.geometry.se3 import invert
+from hd2reg_ros.registration.acceptance import TESTS, Evidence, accept, thresholds
+from hd2reg_ros.registration.factory import make_registrar
+from hd2reg_ros.registration.preprocess import clean_cloud
+
+CALIBRATION_SEEDS = tuple(range(960, 968))
+REPORT_SEEDS = tuple(range(970, 978))
+SENSORS = ("hdl64", "vlp32", "vlp16")
+STYLES = ("urban", "suburban", "road")
+WRONG_DEG, WRONG_M = 5.0, 2.0
+BACKENDS = ("hd2reg", "fpfh")
+# Evidence of the alignment itself (the same for both backends, independent of the model's descriptors): preferred.
+GEOMETRY = ("structure_overlap", "normal_agreement", "overlap", "overlap_rmse")
+
+
+def world_recipe(k: int, seed: int) -> tuple[str, str]:
+    """(sensor, style) of the k-th world of a split: 8 worlds cover 8 of the 9 combinations."""
+    return SENSORS[k % 3], STYLES[(k + k // 3) % 3]
+
+
+# --- pairs ---------------------------------------------------------------------------------------------------
+
+
+def synthetic_pairs(seeds, split: str, frames: int, kitti_per_world: int, hard_per_world: int,
+                    cross_per_world: int, preprocess, max_pairs: int = 0):
+    """Yield (key, meta, source xyz, target xyz, T_gt or None) for one split's worlds (scans made on demand)."""
+    from tqdm import tqdm
+
+    scans: dict[tuple[int, int], np.ndarray] = {}
+    worlds = {}
+    plans = []
+    for k, seed in enumerate(seeds):
+        sensor, style = world_recipe(k, seed)
+        world = SyntheticWorld(seed, style=style, sensor=sensor, length_m=SyntheticWorld.length_for_frames(frames))
+        poses, _ = world.trajectory(frames, np.random.default_rng([seed, 1]))
+        worlds[seed] = (world, poses, sensor, style)
+        pos = poses[:, :3, 3]
+        kitti = kitti_pair_indices(pos)
+        if len(kitti) > kitti_per_world:
+            kitti = [kitti[int(i)] for i in np.linspace(0, len(kitti) - 1, kitti_per_world).round()]
+        rng = np.random.default_rng([seed, 7])
+        hard = []
+        for i in rng.permutation(len(pos)):
+            d = np.linalg.norm(pos - pos[i], axis=1)
+            js = np.flatnonzero((d >= 20.0) & (d <= 40.0) & (np.arange(len(pos)) > i))
+            if len(js):
+                hard.append((int(i), int(rng.choice(js))))
+            if len(hard) >= hard_per_world:
+                break
+        cross = []
+        for c in range(cross_per_world):  # this world's scan (source) against the next world's (target)
+            other = seeds[(k + 1) % len(seeds)]
+            cross.append(("cross", seed, int(rng.integers(len(pos))), (other, int(rng.integers(frames)))))
+        # Interleave kinds, so a run cut short (--max-pairs, or stopped) still has every kind.
+        plans.append(_interleave([[("kitti", seed, i, j) for i, j in kitti],
+                                  [("hard", seed, i, j) for i, j in hard], cross]))
+    plans = _interleave(plans)  # ... and worlds (sensors, styles)
+    if max_pairs:
+        plans = plans[:max_pairs]
+
+    def scan(seed: int, frame: int) -> np.ndarray:
+        if (seed, frame) not in scans:
+            world, poses, _, _ = worlds[seed]
+            xyz, _ = world.scan(poses[frame], np.random.default_rng([seed, 2, frame]))
+            scans[(seed, frame)] = clean_cloud(xyz, preprocess).xyz
+        return scans[(seed, frame)]
+
+    for kind, seed, i, j in tqdm(plans, desc=f"{split} pairs", unit="pair"):
+        _, poses, sensor, style = worlds[seed]
+        if kind == "cross":
+            other, jf = j
+            key = f"{split}/{kind}/{seed}:{i}/{other}:{jf}"
+            meta = dict(split=split, kind=kind, seed=seed, sensor=sensor, style=style, distance_m=None)
+            yield key, meta, scan(seed, i), scan(other, jf), None
+        else:  # target i, source j
+            T_gt = invert(poses[i]) @ poses[j]
+            key = f"{split}/{kind}/{seed}/{i}-{j}"
+            meta = dict(split=split, kind=kind, seed=seed, sensor=sensor, style=style,
+                        distance_m=float(np.linalg.norm(T_gt[:3, 3])))
+            yield key, meta, scan(seed, j), scan(seed, i), T_gt
+
+
+def _interleave(lists: list[list]) -> list:
+    """Round robin: [a0, b0, c0, a1, b1, a2, ...]."""
+    return [lst[n] for n in range(max(map(len, lists), default=0)) for lst in lists if n < len(lst)]
+
+
+def _alternate(iterators):
+    """Items of the iterators in turn (calibration and report pairs alternate: a run cut short has both)."""
+    iterators = [iter(it) for it in iterators]
+    while iterators:
+        for it in list(iterators):
+            try:
+                yield next(it)
+            except StopIteration:
+                iterators.remove(it)
+
+
+def real_pairs(root: Path, preprocess):
+    """Yield (key, meta, source, target, T_gt or None) from the shared real scans that are present."""
+    from hd2reg_ros.data.cloud_io import read_points
+
+    def load(path, cols=None):
+        return clean_cloud(read_points(path, bin_columns=cols)[0] if cols else read_points(path)[0], preprocess).xyz
+
+    clouds, pairs = {}, []
+    d = root / "3dmatch_redkitchen_0_4"
+    if (d / "cloud_bin_0.ply").exists():
+        clouds["3dm0"], clouds["3dm4"] = load(d / "cloud_bin_0.ply"), load(d / "cloud_bin_4.ply")
+        pairs.append(("3dmatch_4_to_0", "3dm4", "3dm0", np.loadtxt(d / "gt_T_0_from_4.txt")))
+    d = root / "kitti00_frames0-1"
+    if (d / "000000.bin").exists():
+        clouds["k00_0"], clouds["k00_1"] = load(d / "000000.bin", 3), load(d / "000001.bin", 3)
+        calib = {}
+        for line in (d / "calib.txt").read_text().splitlines():
+            name, _, vals = line.partition(":")
+            calib[name.strip()] = np.array(vals.split(), dtype=float)
+        Tr = np.vstack([calib["Tr"].reshape(3, 4), [0, 0, 0, 1]])
+        P = [np.vstack([row.reshape(3, 4), [0, 0, 0, 1]]) for row in np.loadtxt(d / "poses.txt", ndmin=2)]
+        pairs.append(("kitti00_1_to_0", "k00_1", "k00_0", invert(Tr) @ invert(P[0]) @ P[1] @ Tr))
+    d = root / "kitti_raw_0002_3frames"
+    if (d / "0000000000.bin").exists():
+        for f in range(3):
+            clouds[f"raw{f}"] = load(d / f"{f:010d}.bin", 4)
+        for f in range(2):
+            pairs.append((f"kitti_raw_{f + 1}_to_{f}", f"raw{f + 1}", f"raw{f}",
+                          np.loadtxt(d / f"icp_estimate_T_{f}_from_{f + 1}.txt")))
+    d = root / "velodyne_pair"
+    if (d / "251370668.pcd").exists():
+        clouds["vel_t"], clouds["vel_s"] = load(d / "251370668.pcd"), load(d / "251371071.pcd")
+        pairs.append(("velodyne_pair", "vel_s", "vel_t", np.loadtxt(d / "small_gicp_variant" / "T_target_source.txt")))
+    # Wrong by construction: scans of different places (and an indoor fragment against an outdoor scan).
+    for src, tgt in (("k00_0", "vel_t"), ("raw0", "k00_0"), ("vel_s", "raw2"), ("3dm4", "k00_1")):
+        if src in clouds and tgt in clouds:
+            pairs.append((f"cross_{src}_to_{tgt}", src, tgt, None))
+    for name, src, tgt, T_gt in pairs:
+        meta = dict(split="real", kind="cross" if T_gt is None else "real", seed=None, sensor=name, style="real",
+                    distance_m=None if T_gt is None else float(np.linalg.norm(T_gt[:3, 3])))
+        yield f"real/{name}", meta, clouds[src], clouds[tgt], T_gt
+
+
+# --- registration with cache ---------------------------------------------------------------------------------
+
+
+def register_all(pair_iter, registrars: dict, cache: dict, cache_path: Path) -> None:
+    for key, meta, src, tgt, T_gt in pair_iter:
+        for backend, reg in registrars.items():
+            ck = f"{backend}|{key}"
+            if ck in cache:
+                continue
+            t0 = time.perf_counter()
+            result = reg.register(src, tgt)
+            ms = (time.perf_counter() - t0) * 1e3
+            row = dict(meta, key=key, backend=backend, pre_reason=result.reason if not result.success else "",
+                       evidence=result.evidence, ms=ms, rre_deg=None, rte_m=None)
+            if result.success:
+                if T_gt is not None:
+                    rre, rte = pair_errors(result.T_target_source, T_gt)
+                    row.update(rre_deg=rre, rte_m=rte)
+                row["right"] = T_gt is not None and row["rre_deg"] < WRONG_DEG and row["rte_m"] < WRONG_M
+            else:
+                row["right"] = None  # the backend's own checks failed: no pose to judge
+            cache[ck] = row
+        cache_path.write_text(json.dumps(cache, indent=0, allow_nan=True))
+
+
+# --- threshold choice and table ------------------------------------------------------------------------------
+
+
+def judged(rows: list[dict]) -> list[dict]:
+    """Rows whose backend produced a pose (its own checks passed): the ones acceptance decides."""
+    return [r for r in rows if not r["pre_reason"]]
+
+
+def choose_thresholds(rows: list[dict], backend: str, margin: float) -> dict[str, float]:
+    """{field: threshold} for the fewest tests that reject every wrong calibration result while accepting every
+    right KITTI-protocol / real result with ``margin`` to spare (see the module docstring)."""
+    rows = [r for r in judged(rows) if r["backend"] == backend]
+    keep = [r for r in rows if r["right"] and r["kind"] in ("kitti", "real")]
+    wrong = [r for r in rows if not r["right"]]
+    candidates = {}
+    for field, kind, _ in TESTS:
+        vals = np.array([r["evidence"].get(field) for r in keep], dtype=float)
+        vals = vals[np.isfinite(vals)]
+        if not len(vals):
+            continue
+        t = float(vals.min() * (1.0 - margin)) if kind == "min" else float(vals.max() * (1.0 + margin))
+        if t <= 0:
+            continue
+        rejected = set()
+        for k, r in enumerate(wrong):
+            v = r["evidence"].get(field)
+            if v is not None and math.isfinite(v) and ((kind == "min" and v < t) or (kind == "max" and v > t)):
+                rejected.add(k)
+        candidates[field] = (t, rejected)
+    chosen, left = {}, set(range(len(wrong)))
+    for pool in (GEOMETRY, tuple(candidates)):  # the alignment's geometry first, the stages only if needed
+        pool = {f: candidates[f] for f in pool if f in candidates}
+        while left and pool:
+            field, (t, rej) = max(pool.items(), key=lambda kv: len(kv[1][1] & left))
+            if not rej & left:
+                break
+            chosen[field] = t
+            left -= rej
+            del pool[field]
+    if left:
+        print(f"[{backend}] {len(left)} wrong calibration result(s) pass every test at margin {margin}: "
+              + ", ".join(wrong[k]["key"] for k in sorted(left)))
+    return chosen
+
+
+def config_with(thresholds_by_backend: dict[str, dict[str, float]], base: Config) -> Config:
+    overrides = {}
+    for backend, chosen in thresholds_by_backend.items():
+        for field, kind, _ in TESTS:
+            key = f"{backend}_{kind}_{field}"
+            if key in type(base.acceptance).model_fields:
+                value = chosen.get(field, 0.0)
+                overrides[f"acceptance.{key}"] = int(value) if isinstance(
+                    getattr(base.acceptance, key), int) else value
+    return base.with_overrides(overrides)
+
+
+def off_except(config: Config, backend: str, field: str) -> Config:
+    """``config`` with the backend's test of ``field`` switched off (the other tests as they are)."""
+    keys = [f"{backend}_{kind}_{f}" for f, kind, _ in TESTS if f == field]
+    return config.with_overrides({f"acceptance.{k}": 0 for k in keys if k in type(config.acceptance).model_fields})
+
+
+def decide(row: dict, config: Config) -> str:
+    """The final reason of a cached row under ``config`` ('' = success)."""
+    if row["pre_reason"]:
+        return row["pre_reason"]
+    return accept(Evidence.from_dict(row["evidence"]), config, row["backend"])
+
+
+def table(rows: list[dict], config: Config) -> list[dict]:
+    """FA / FR per backend and group. FA = wrong results accepted / wrong results produced; FR = right results
+    rejected / right results; 'right' counts only results the backend's own checks let through."""
+    out = []
+    groups = (("calibration", "kitti"), ("calibration", "hard"), ("calibration", "cross"), ("real", "real"),
+              ("real", "cross"), ("report", "kitti"), ("report", "hard"), ("report", "cross"))
+    for backend in BACKENDS:
+        for split, kind in groups:
+            sel = [r for r in rows if r["backend"] == backend and r["split"] == split and r["kind"] == kind]
+            if not sel:
+                continue
+            own = sum(bool(r["pre_reason"]) for r in sel)
+            produced = judged(sel)
+            right = [r for r in produced if r["right"]]
+            wrong = [r for r in produced if not r["right"]]
+            fa = sum(decide(r, config) == "" for r in wrong)
+            fr = sum(decide(r, config) != "" for r in right)
+            out.append(dict(backend=backend, split=split, kind=kind, pairs=len(sel), own_failures=own,
+                            right=len(right), wrong=len(wrong), false_accepts=fa, false_rejects=fr,
+                            accepted_right_pct=100.0 * (len(right) - fr) / len(right) if right else None))
+    return out
+
+
+def markdown(tab: list[dict], config: Config, rows: list[dict], chosen: dict, png: str | None) -> str:
+    lines = ["# Calibrated acceptance", "",
+             "Generated by `scripts/calibrate_acceptance.py` (its docstring: data, labels, the choice rule). "
+             "A result is **wrong** at >= 5 deg or >= 2 m (issue 12). `success` = the backend's own checks "
+             "(too few points, coarse support, FPFH ICP fitness, degeneracy) pass **and** every acceptance test "
+             "below passes (`hd2reg_ros/registration/acceptance.py`); otherwise `reason` names the failed test, "
+             "e.g. `acceptance: structure overlap 0.08 < 0.6`. The evidence of every result is in "
+             "`RegistrationResult.evidence` (`hd2reg register` prints it).", "",
+             f"This page: {len(rows) // max(1, len({r['backend'] for r in rows}))} pairs per backend "
+             f"(`--kitti-per-world`, `--hard-per-world`, `--cross-per-world` set the sizes; the cache "
+             f"`--work/evidence.json` re-runs the choice and this table with `--from-cache`).", "",
+             "## Thresholds (the schema's defaults, `acceptance.*`)", "",
+             "| key | value |", "| --- | --- |"]
+    for key, value in config.acceptance.model_dump().items():
+        if value and value is not True:
+            lines.append(f"| `acceptance.{key}` | {value} |")
+    lines += ["", "Every other `acceptance.*` threshold is 0 (off): the tests exist (`acceptance.TESTS`), the "
+              "calibration did not need them. What the rule of the script's docstring chose on the calibration "
+              "seeds (per test the loosest threshold 20 % inside every right KITTI-protocol / real result, then "
+              "the fewest tests, the alignment's geometry first, that reject every wrong result): "
+              + "; ".join(f"{b}: " + (", ".join(f"{k} {v:.3g}" for k, v in c.items()) or "none")
+                          for b, c in chosen.items())
+              + ". The schema ships them rounded down to one value for both backends (looser: fewer false "
+              "rejects; the table below is computed with the shipped values).", "",
+              "## False accepts / false rejects", "",
+              "Seeds: calibration 960-967 (thresholds chosen here), report 970-977 (never tuned on); `real` = "
+              "the shared real scans (joined the calibration). *own failures*: results the backend already "
+              "reported as failures (no pose to judge). FA = accepted wrong results / wrong results; "
+              "FR = rejected right results / right results.", "",
+              "| backend | seeds | pairs | n | own failures | right | wrong | false accepts | false rejects | "
+              "right accepted |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for t in tab:
+        pct = "–" if t["accepted_right_pct"] is None else f"{t['accepted_right_pct']:.1f} %"
+        lines.append(f"| {t['backend']} | {t['split']} | {t['kind']} | {t['pairs']} | {t['own_failures']} | "
+                     f"{t['right']} | {t['wrong']} | **{t['false_accepts']}** / {t['wrong']} | "
+                     f"{t['false_rejects']} / {t['right']} | {pct} |")
+    lines += ["", "## Closest calls", "",
+              "Per shipped test: the lowest value among right KITTI-protocol / real results (all splits) and the "
+              "highest among the wrong results that no other shipped test rejects (the margin the test has).", "",
+              "| backend | test | threshold | lowest right | highest wrong left to it |",
+              "| --- | --- | --- | --- | --- |"]
+    for backend in BACKENDS:
+        limits = thresholds(config, backend)
+        produced = [r for r in judged(rows) if r["backend"] == backend]
+        for field, kind, label in TESTS:
+            t = limits.get(field, 0.0)
+            if not t or kind != "min":
+                continue
+            others = off_except(config, backend, field)
+            right = [r["evidence"].get(field) for r in produced if r["right"] and r["kind"] in ("kitti", "real")]
+            wrong = [r["evidence"].get(field) for r in produced if not r["right"] and
+                     accept(Evidence.from_dict(r["evidence"]), others, backend) == ""]
+            right = [v for v in right if v is not None and math.isfinite(v)]
+            wrong = [v for v in wrong if v is not None and math.isfinite(v)]
+            lines.append(f"| {backend} | {label} | {t:.3g} | {min(right):.3f} | " if right else
+                         f"| {backend} | {label} | {t:.3g} | – | ")
+            lines[-1] += f"{max(wrong):.3f} |" if wrong else "– |"
+    real = [r for r in rows if r["split"] == "real"]
+    if real:
+        lines += ["", "## Real pairs", "", "| pair | backend | error before acceptance | right | decision |",
+                  "| --- | --- | --- | --- | --- |"]
+        for r in sorted(real, key=lambda r: (r["key"], r["backend"])):
+            err = ("own failure" if r["pre_reason"] else
+                   "no GT (different places)" if r["rre_deg"] is None else
+                   f"{r['rre_deg']:.2f} deg / {r['rte_m']:.2f} m")
+            reason = decide(r, config) or "accepted"
+            lines.append(f"| {r['key'][5:]} | {r['backend']} | {err} | {r['right']} | {reason} |")
+    lines += ["", "## The evidence", "",
+              "Computed by both backends after the final transform, on their 0.3 m voxelised clouds, with the gate of "
+              "two voxels (0.6 m) that the degeneracy check already uses:", "",
+              "- `overlap`: fraction of source points with a target point within the gate;",
+              "- `structure_overlap`: the same fraction over the source points on non-horizontal surfaces "
+              "(normal rotated into the target frame with |n_z| < 0.7: walls, poles, trunks, cars). LiDAR scans are "
+              "half ground, and the ground overlaps under almost any yaw and a few metres of shift, so `overlap` "
+              "stays high for wrong poses; the structure does not;",
+              "- `normal_agreement`: fraction of the overlapping points whose normal agrees with the target's "
+              "within 30 deg. A wrong pose that still overlaps (a small indoor fragment inside a room, a scan "
+              "dropped into a dense scene) lands points near surfaces of the wrong orientation;",
+              "- `overlap_rmse`, `coarse_inliers`, `coarse_inlier_ratio` (HD2Reg: RANSAC inliers per F^H match; "
+              "FPFH: RANSAC fitness), `fine_inliers` / `fine_inlier_ratio` (HD2Reg: local F^L matches within the "
+              "gate after the final transform; FPFH: ICP fitness), `coarse_final_deg` / `coarse_final_m` (how "
+              "far the refinement moved the coarse transform), `inlier_overlap_score` / `inlier_saliency` "
+              "(HD2Reg: mean O and S^H of the coarse inliers) — recorded, candidates of the choice, and in "
+              "every result's `evidence`."]
+    if png:
+        lines += ["", f"![evidence of right and wrong results]({png})"]
+    lines += ["", "Pair kinds: `kitti` = KITTI protocol (~10 m apart), `hard` = 20-40 m apart, `cross` = scans of "
+              "two different worlds / places (wrong by construction).", ""]
+    return "\n".join(lines)
+
+
+def scatter(rows: list[dict], path: Path, config: Config) -> None:
+    """Structure overlap vs normal agreement of every judged result, right vs wrong, thresholds dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax, backend in zip(axes, BACKENDS):
+        sel = [r for r in judged(rows) if r["backend"] == backend]
+        for right, colour, label in ((True, "tab:green", "right"), (False, "tab:red", "wrong")):
+            pts = np.array([(r["evidence"].get("structure_overlap", np.nan),
+                             r["evidence"].get("normal_agreement", np.nan))
+                            for r in sel if bool(r["right"]) == right], dtype=float).reshape(-1, 2)
+            ax.scatter(pts[:, 0], pts[:, 1], s=14, c=colour, label=f"{label} ({len(pts)})", alpha=0.7)
+        ax.set_xlabel("structure overlap (non-horizontal source points within 2 voxels)")
+        ax.set_ylabel("normal agreement (overlapping points, 30 deg)")
+        for field, line in (("structure_overlap", ax.axvline), ("normal_agreement", ax.axhline)):
+            t = getattr(config.acceptance, f"{backend}_min_{field}", 0.0)
+            if t:
+                line(t, color="k", ls="--", lw=1)
+        ax.set_title(f"{backend}: results past the backend's own checks")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, default=Path("results/acceptance"), help="cache folder (evidence.json)")
+    ap.add_argument("--real-data", type=Path, default=None, help="folder of the shared real scans (optional)")
+    ap.add_argument("--config", type=Path, default=None, help="YAML whose acceptance.* thresholds the table uses "
+                                                              "(default: the schema's defaults)")
+    ap.add_argument("--frames", type=int, default=120, help="trajectory length per world (10 Hz)")
+    ap.add_argument("--kitti-per-world", type=int, default=6)
+    ap.add_argument("--hard-per-world", type=int, default=2)
+    ap.add_argument("--cross-per-world", type=int, default=2)
+    ap.add_argument("--max-pairs", type=int, default=0, help="cap on pairs per split (0 = all)")
+    ap.add_argument("--margin", type=float, default=0.2, help="relative margin of a chosen threshold")
+    ap.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
+    ap.add_argument("--from-cache", action="store_true", help="use the cached evidence only (no registration)")
+    ap.add_argument("--doc", type=Path, default=Path("docs/ACCEPTANCE.md"))
+    ap.add_argument("--png", type=Path, default=Path("docs/acceptance_evidence.png"))
+    args = ap.parse_args()
+
+    args.work.mkdir(parents=True, exist_ok=True)
+    cache_path = args.work / "evidence.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    base = load_config(args.config)
+    if not args.from_cache:
+        off = base.with_overrides({"acceptance.enabled": False})
+        registrars = {b: make_registrar(off.with_overrides({"registration.backend": b})) for b in args.backends}
+        if args.real_data is not None and args.real_data.is_dir():
+            register_all(real_pairs(args.real_data, base.preprocess), registrars, cache, cache_path)
+        splits = [synthetic_pairs(seeds, name, args.frames, args.kitti_per_world, args.hard_per_world,
+                                  args.cross_per_world, base.preprocess, args.max_pairs)
+                  for name, seeds in (("calibration", CALIBRATION_SEEDS), ("report", REPORT_SEEDS))]
+        register_all(_alternate(splits), registrars, cache, cache_path)
+    rows = [r for r in cache.values() if r["backend"] in args.backends]
+    calib = [r for r in rows if r["split"] in ("calibration", "real")]
+    chosen = {b: choose_thresholds(calib, b, args.margin) for b in args.backends}
+    print("chosen on the calibration seeds:", json.dumps(chosen, indent=1))
+    print("as a config:", json.dumps({k: v for k, v in config_with(chosen, base).acceptance.model_dump().items()
+                                      if v}, indent=1))
+    tab = table(rows, base)
+    png = None
+    if args.png:
+        scatter(rows, args.png, base)
+        png = args.png.name if args.png.parent == args.doc.parent else str(args.png)
+    text = markdown(tab, base, rows, chosen, png)
+    if args.doc:
+        args.doc.parent.mkdir(parents=True, exist_ok=True)
+        args.doc.write_text(text, encoding="utf-8")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,181 @@
+"""Calibrated acceptance (registration/acceptance.py): every test's reason, the evidence of both backends, and the
+rejection of wrong results that the backends' own checks let through (out-of-domain and low-overlap pairs)."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from hd2reg_ros.config import Config, ModelConfig
+from hd2reg_ros.geometry.se3 import (invert, random_transform, rre_deg, rte_m, transform_from_pose,
+                                     transform_points)
+from hd2reg_ros.geometry.subsample import grid_subsample
+from hd2reg_ros.registration.acceptance import TESTS, Evidence, accept
+from hd2reg_ros.registration.fpfh import FpfhRegistrar
+from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
+from scene_helpers import structured_scene
+from test_hd2reg_matching import oracle_outputs
+
+EVIDENCE_KEYS = set(Evidence.__dataclass_fields__)
+
+
+def off(**limits) -> Config:
+    """Every acceptance threshold 0 (off) except ``limits`` (``{"hd2reg_min_overlap": 0.25}``)."""
+    config = Config()
+    zero = {f"acceptance.{k}": 0 for k in type(config.acceptance).model_fields if k != "enabled"}
+    return config.with_overrides({**zero, **{f"acceptance.{k}": v for k, v in limits.items()}})
+
+
+def good_evidence(backend="hd2reg") -> Evidence:
+    return Evidence(backend=backend, source_points=5000, overlap=0.8, overlap_rmse=0.2, structure_points=2000,
+                    structure_overlap=0.85, normal_agreement=0.9, coarse_inliers=150, coarse_inlier_ratio=0.08,
+                    fine_inliers=3000, fine_inlier_ratio=0.99, coarse_final_deg=0.3, coarse_final_m=0.1,
+                    inlier_overlap_score=0.7, inlier_saliency=0.5)
+
+
+# --- the decision rule -----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("field, kind, label", TESTS)
+def test_each_threshold_names_itself_in_the_reason(field, kind, label):
+    key = f"hd2reg_{kind}_{field}"
+    assert key in type(Config().acceptance).model_fields
+    good = getattr(good_evidence(), field)
+    limit = good * 2 if kind == "min" else good / 2
+    limit = min(limit, 1.0) if kind == "min" and isinstance(good, float) and good <= 1 else limit
+    if kind == "min" and isinstance(good, int):
+        limit = int(limit)
+    config = off(**{key: limit})
+    reason = accept(good_evidence(), config)
+    sign = "<" if kind == "min" else ">"
+    assert reason.startswith(f"acceptance: {label} ") and f" {sign} " in reason, reason
+    assert accept(good_evidence(), off()) == ""  # the same evidence passes with the test off
+
+
+def test_reason_reads_like_the_issue():
+    evidence = good_evidence()
+    evidence.overlap = 0.08
+    assert accept(evidence, off(hd2reg_min_overlap=0.25)) == "acceptance: overlap 0.08 < 0.25"
+
+
+def test_missing_evidence_a_disabled_section_and_the_backend_prefix():
+    evidence = good_evidence("fpfh")
+    evidence.inlier_overlap_score = float("nan")  # FPFH has no overlap scores: the test does not apply
+    assert accept(evidence, off(hd2reg_min_inlier_overlap_score=0.9)) == ""
+    evidence.overlap = 0.01
+    assert accept(evidence, off(hd2reg_min_overlap=0.25)) == ""  # another backend's threshold
+    assert accept(evidence, off(fpfh_min_overlap=0.25)).startswith("acceptance: overlap")
+    disabled = off(fpfh_min_overlap=0.25).with_overrides({"acceptance.enabled": False})
+    assert accept(evidence, disabled) == ""
+
+
+def test_evidence_round_trips_through_its_dict():
+    e = good_evidence()
+    e.inlier_saliency = float("nan")
+    back = Evidence.from_dict(e.as_dict())
+    assert math.isnan(back.inlier_saliency) and back.coarse_inliers == e.coarse_inliers
+    assert Evidence.from_dict({**e.as_dict(), "inlier_saliency": None}).inlier_saliency != 0.0
+
+
+def test_the_shipped_thresholds_accept_good_evidence_of_both_backends():
+    for backend in ("hd2reg", "fpfh"):
+        assert accept(good_evidence(backend), Config()) == "", backend
+
+
+# --- the backends ----------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def scene_pair():
+    """A structured scene seen from two frames (T_gt) and an unrelated scene, as voxelised clouds."""
+    rng = np.random.default_rng(21)
+    tgt = grid_subsample(structured_scene(11), 0.3)
+    T_gt = random_transform(rng, max_angle_deg=20.0, max_translation=3.0, yaw_only=True)
+    keep = rng.random(len(tgt)) > 0.2
+    src = transform_points(invert(T_gt), tgt[keep]) + rng.normal(scale=0.01, size=(int(keep.sum()), 3))
+    other = grid_subsample(structured_scene(29), 0.3)
+    return src, tgt, T_gt, other
+
+
+def fpfh() -> FpfhRegistrar:
+    """The FPFH backend with a lower RANSAC cap (a pair without a solution runs to the cap: keeps the test fast)."""
+    return FpfhRegistrar(Config().with_overrides({"fpfh.ransac_max_iterations": 2_000}))
+
+
+def matcher(**hd2reg) -> HD2RegRegistrar:
+    config = Config().with_overrides({f"hd2reg.{k}": v for k, v in hd2reg.items()})
+    return HD2RegRegistrar(config, model_config=ModelConfig.lidar())
+
+
+def test_evidence_of_both_backends_is_in_the_result_and_its_summary(scene_pair):
+    src, tgt, T_gt, _ = scene_pair
+    fs, ft = oracle_outputs(src, tgt, T_gt, np.random.default_rng(0), outlier_fraction=0.5)
+    hd = matcher().register_features(src, tgt, fs, ft)
+    fp = fpfh().register(src, tgt)
+    for result, backend in ((hd, "hd2reg"), (fp, "fpfh")):
+        assert result.success, (backend, result.reason)
+        assert set(result.evidence) == EVIDENCE_KEYS and result.evidence["backend"] == backend
+        assert result.summary()["evidence"] == result.evidence
+        assert result.evidence["overlap"] > 0.5 and result.evidence["coarse_inliers"] > 0
+        assert rre_deg(result.T_target_source, T_gt) < 1.0 and rte_m(result.T_target_source, T_gt) < 0.2
+    assert math.isfinite(hd.evidence["inlier_overlap_score"]) and math.isnan(fp.evidence["inlier_overlap_score"])
+
+
+def test_a_planted_wrong_pose_with_full_descriptor_support_is_rejected(scene_pair):
+    """Descriptors that encode a 15 deg / 5 m wrong pose: RANSAC and the local stage fully agree with it, so only
+    the alignment's geometry can tell; it is rejected as an acceptance failure, not reported as success."""
+    src, tgt, T_gt, _ = scene_pair
+    T_bad = transform_from_pose([5.0, 0.0, 0.0], [0.0, 0.0, np.sin(np.deg2rad(7.5)), np.cos(np.deg2rad(7.5))]) @ T_gt
+    fs, ft = oracle_outputs(src, tgt, T_bad, np.random.default_rng(1), outlier_fraction=0.0, radius=0.5)
+    result = matcher(keypoints=4000).register_features(src, tgt, fs, ft)
+    assert not result.success and result.reason.startswith("acceptance: "), result.reason
+    assert result.evidence["coarse_inlier_ratio"] > 0.1  # the descriptors fully support the wrong pose
+    np.testing.assert_array_equal(result.T_target_source, np.eye(4))
+
+
+def test_unrelated_scenes_are_rejected_by_fpfh(scene_pair):
+    """The synthetic stand-in of an out-of-domain pair (always runs): two different structured scenes."""
+    src, _, _, other = scene_pair
+    result = fpfh().register(src, other)
+    assert not result.success, result.evidence
+    assert result.reason
+
+
+def test_unrelated_scenes_are_rejected_by_hd2reg_with_oracle_like_support(scene_pair):
+    """Descriptors that match unrelated scenes one to one (what an out-of-domain model can do): the pose they
+    give has support in the descriptors only, not in the geometry."""
+    src, _, T_gt, other = scene_pair
+    rng = np.random.default_rng(2)
+    half = np.deg2rad(25.0) / 2  # a level pose: the two grounds coincide, as two street scans' would
+    T_any = transform_from_pose([3.0, -2.0, 0.0], [0.0, 0.0, np.sin(half), np.cos(half)]) @ T_gt
+    # Pretend the scenes correspond under T_any: every source point with an "other" point within 0.5 m (the
+    # shared ground, some walls) gets that point's descriptor.
+    fs, ft = oracle_outputs(src, other, T_any, rng, outlier_fraction=0.0, radius=0.5)
+    # Keypoints = 1000 such source points and their partners (overlap score 1 there, 0 elsewhere), so RANSAC
+    # finds T_any with full support and the result reaches the acceptance tests.
+    d, j = cKDTree(other).query(transform_points(T_any, src))
+    chosen = rng.choice(np.flatnonzero(d < 0.5), 1000, replace=False)
+    fs["overlap"], ft["overlap"] = np.zeros(len(src)), np.zeros(len(other))
+    fs["overlap"][chosen], ft["overlap"][j[chosen]] = 1.0, 1.0
+    result = matcher(keypoints=1000).register_features(src, other, fs, ft)
+    assert result.counts["coarse_inliers"] >= 100, result.reason
+    assert not result.success, result.evidence
+    # The degeneracy check may speak first (only the grounds overlap); the acceptance tests reject it as well.
+    assert accept(Evidence.from_dict(result.evidence), Config()).startswith("acceptance: ")
+
+
+def test_out_of_domain_3dmatch_pair_is_rejected_by_both_backends(real_data):
+    """The indoor 3DMatch fragments (outside the LiDAR model's domain): issue 12 saw success with a 161 deg
+    error. Either backend may still fail its own checks first; it must never report success."""
+    from hd2reg_ros.data.cloud_io import read_points
+    from hd2reg_ros.registration.preprocess import clean_cloud
+
+    d = real_data / "3dmatch_redkitchen_0_4"
+    if not (d / "cloud_bin_0.ply").exists():
+        pytest.skip("3DMatch fixture absent")
+    config = Config()
+    src = clean_cloud(read_points(d / "cloud_bin_4.ply")[0], config.preprocess).xyz
+    tgt = clean_cloud(read_points(d / "cloud_bin_0.ply")[0], config.preprocess).xyz
+    for registrar in (HD2RegRegistrar(config), FpfhRegistrar(config)):
+        result = registrar.register(src, tgt)
+        assert not result.success, (registrar.name, result.evidence)
+        assert result.reason
