@@ -97,7 +97,7 @@ register_node:
       publish_tf: true
       qos_reliability: best_effort
       qos_depth: 5
-      queue_size: 4
+      queue_size: 1
       offline: false
       position_covariance_floor: 0.0001
       orientation_covariance_floor: 1.0e-06

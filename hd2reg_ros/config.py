@@ -92,7 +92,8 @@ class OdometryConfig(_Section):
                                                            "time of the last accepted one get the prediction "
                                                            "(bridged), later ones are lost and re-anchor, and a "
                                                            "result later than this needs the cross-check; covers a "
-                                                           "node answering at ~1 Hz with jitter [s]")
+                                                           "node answering at ~1 Hz with jitter (3 s lets a wrong "
+                                                           "result inside the 4 m cap through: test_odometry) [s]")
     use_prior_as_initial_guess: bool = Field(True, description="also refine from the motion prior and keep the "
                                                                "better-supported of the two results (fpfh: "
                                                                "always; hd2reg with refine gicp: when its result "
@@ -248,8 +249,10 @@ class NodeConfig(_Section):
     qos_reliability: Literal["best_effort", "reliable"] = Field("best_effort", description="input QoS reliability "
                                                                                           "(live mode)")
     qos_depth: int = Field(5, ge=1, le=1000, description="input QoS history depth (live mode)")
-    queue_size: int = Field(4, ge=1, le=1000, description="live mode: work queue between callback and worker; "
-                                                          "when full the oldest frame is dropped (counted)")
+    queue_size: int = Field(1, ge=1, le=1000, description="live mode: work queue between callback and worker; "
+                                                          "when full the oldest frame is dropped (counted). 1 = "
+                                                          "always the newest frame: the least latency and the "
+                                                          "shortest gaps between registered frames")
     offline: bool = Field(False, description="never drop a frame: reliable keep-all input and an unbounded work "
                                              "queue (12 B per queued point), whatever qos_* and queue_size say")
     position_covariance_floor: float = Field(1e-4, gt=0.0, description="minimum position variance [m^2]")

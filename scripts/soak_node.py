@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import random
-import signal
 import struct
 import subprocess
 import sys
@@ -32,17 +31,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def vm_rss_mb(pid: int) -> float:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
 
 
 def prepare_clouds(args) -> tuple[list[bytes], int]:
@@ -187,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
+
+    from hd2reg_ros.ros.register_node import rss_mb
+    from hd2reg_ros.ros.replay import stop_node
     from nav_msgs.msg import Odometry as OdometryMsg
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
@@ -199,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def sample() -> None:
         while not stop.wait(args.sample_sec):
-            s = {"t_s": round(time.monotonic() - t0, 1), "answered": len(answered), "rss_mb": vm_rss_mb(node.pid)}
+            s = {"t_s": round(time.monotonic() - t0, 1), "answered": len(answered), "rss_mb": rss_mb(node.pid)}
             series.append(s)
             print(f"t={s['t_s']:7.1f} s  clouds={s['answered']:5d}  rss={s['rss_mb']:7.1f} MB", flush=True)
 
@@ -238,18 +229,12 @@ def main(argv: list[str] | None = None) -> int:
         stop.set()
         sampler.join()
         series.append({"t_s": round(time.monotonic() - t0, 1), "answered": len(answered),
-                       "rss_mb": vm_rss_mb(node.pid)})
+                       "rss_mb": rss_mb(node.pid)})
         client.destroy_node()
     finally:
         stop.set()
         rclpy.try_shutdown()
-        if node.poll() is None:
-            node.send_signal(signal.SIGINT)
-            try:
-                node.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                node.kill()
-                node.wait()
+        stop_node(node, timeout=15)
 
     summary = summarise(series, args.warmup_clouds)
     summary.update(clouds_sent=sent, unanswered=unanswered, minutes=round((series[-1]["t_s"] if series else 0) / 60, 2),

@@ -221,9 +221,10 @@ def trim_malloc() -> None:
         libc.malloc_trim(0)
 
 
-def rss_mb() -> float:
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident memory of a process (this one by default) in MB from /proc; NaN where /proc is unavailable."""
     try:
-        with open("/proc/self/status") as f:
+        with open(f"/proc/{pid}/status") as f:
             for line in f:
                 if line.startswith("VmRSS:"):
                     return int(line.split()[1]) / 1024.0

@@ -61,12 +61,13 @@ def _log_tail(log_path: Path, lines: int = 20) -> str:
         return ""
 
 
-def _stop_node(node_proc: subprocess.Popen) -> None:
+def stop_node(node_proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """SIGINT a spawned node, then kill it after ``timeout`` seconds."""
     if node_proc.poll() is not None:
         return
     node_proc.send_signal(signal.SIGINT)
     try:
-        node_proc.wait(timeout=10)
+        node_proc.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
         node_proc.kill()
         node_proc.wait()
@@ -158,7 +159,7 @@ def replay(bag: str | Path, out: str | Path, *, topic: str | None = None, node_t
     finally:
         rclpy.try_shutdown()
         if node_proc is not None:
-            _stop_node(node_proc)
+            stop_node(node_proc)
 
     kept = [i for i, s in enumerate(stamps) if s in received]
     if not kept:
