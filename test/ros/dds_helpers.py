@@ -70,3 +70,17 @@ def set_parameter(tester, client, name, value):
 
 def last_values(diags):
     return {kv.key: kv.value for kv in diags[-1].status[0].values} if diags else {}
+
+
+def client_node(name: str, odoms: list, diags: list, topic: str = "points"):
+    """A client node: a reliable PointCloud2 publisher on ``topic``; nav_msgs/Odometry on ``odom`` and
+    /diagnostics appended to the given lists. Returns (node, publisher)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    tester = rclpy.create_node(name)
+    pub = tester.create_publisher(PointCloud2, topic, QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    tester.create_subscription(Odometry, "odom", odoms.append, 10)
+    tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+    return tester, pub

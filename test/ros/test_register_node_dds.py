@@ -13,7 +13,6 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import TransformStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rcl_interfaces.srv import SetParameters  # noqa: E402
@@ -23,7 +22,8 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 
 from hd2reg_ros.geometry.se3 import invert, make_transform, transform_points  # noqa: E402
 
-from dds_helpers import cloud_msg, last_values, set_parameter, spin_until, start_node, stop_node  # noqa: E402
+from dds_helpers import (cloud_msg, last_values, set_parameter, spin_until, start_node, stop_node,  # noqa: E402
+                         client_node)
 from scene_helpers import structured_scene  # noqa: E402
 
 STEP_M = 1.0
@@ -71,11 +71,7 @@ def test_bad_input_is_counted_and_reset_answers(ros_env):
     rclpy.init()
     odoms, diags = [], []
     try:
-        tester = rclpy.create_node("tester_bad")
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        pub = tester.create_publisher(PointCloud2, "points", qos)
-        tester.create_subscription(Odometry, "odom", odoms.append, 10)
-        tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+        tester, pub = client_node("tester_bad", odoms, diags)
         reset = tester.create_client(Trigger, "/register_node/reset")
         assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 60), "node did not come up"
         base = 1_700_000_000_000_000_000
@@ -182,11 +178,7 @@ def test_parameters_at_run_time_are_applied_or_refused(ros_env):
     rclpy.init()
     odoms, diags = [], []
     try:
-        tester = rclpy.create_node("tester_params")
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        pub = tester.create_publisher(PointCloud2, "points", qos)
-        tester.create_subscription(Odometry, "odom", odoms.append, 10)
-        tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+        tester, pub = client_node("tester_params", odoms, diags)
         params = tester.create_client(SetParameters, "/register_node/set_parameters")
         assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 60), "node did not come up"
         assert params.wait_for_service(timeout_sec=10)
@@ -242,11 +234,7 @@ def test_checkpoint_change_rebuilds_the_model_on_a_running_node(ros_env, tmp_pat
     rclpy.init()
     odoms, diags = [], []
     try:
-        tester = rclpy.create_node("tester_checkpoint")
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        pub = tester.create_publisher(PointCloud2, "points", qos)
-        tester.create_subscription(Odometry, "odom", odoms.append, 10)
-        tester.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+        tester, pub = client_node("tester_checkpoint", odoms, diags)
         params = tester.create_client(SetParameters, "/register_node/set_parameters")
         assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 60), "node did not come up"
         assert params.wait_for_service(timeout_sec=10)
