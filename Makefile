@@ -47,5 +47,4 @@ clean:
 	rm -rf $(DEMO) build install log .pytest_cache
 
 benchmark: $(STAMP)
-	$(BIN)/python -m pip install -q -r requirements-bench.txt
 	$(BIN)/hd2reg benchmark --out docs/BENCHMARKS.md --work results/benchmark $(if $(wildcard ../shared/data/real),--real-data ../shared/data/real)

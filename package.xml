@@ -22,7 +22,7 @@
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
 
-  <!-- Python libraries (rosdep keys). small_gicp has no rosdep key, and Ubuntu 24.04's python3-pydantic is 1.x
+  <!-- Python libraries (rosdep keys). small_gicp and kiss-icp have no rosdep key, and Ubuntu 24.04's python3-pydantic is 1.x
        while the configuration schema needs 2.x: after `rosdep install`, `pip install -r requirements.txt` brings
        the pinned versions (README, "ROS 2"). -->
   <exec_depend>python3-numpy</exec_depend>

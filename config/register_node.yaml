@@ -62,7 +62,16 @@ register_node:
       fpfh_max_coarse_final_deg: 0.0
       fpfh_max_coarse_final_m: 0.0
     odometry:
+      strategy: tracked
       step: 1
+      track_voxel_m: 1.0
+      track_max_points_per_voxel: 20
+      track_gap_check_sec: 0.3
+      track_max_gap_sec: 1.5
+      keyframe_distance_m: 20.0
+      keyframe_rotation_deg: 30.0
+      keyframe_interval_sec: 5.0
+      keyframe_check: async
       max_speed_mps: 50.0
       max_angular_rate_dps: 90.0
       max_accel_mps2: 4.0

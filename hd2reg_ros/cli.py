@@ -49,7 +49,7 @@ def cmd_odometry(args: argparse.Namespace) -> int:
     from .data.sequence_source import open_sequence
     from .eval.odometry_report import format_metrics_table, write_odometry_outputs
     from .geometry.se3 import invert
-    from .odometry import Odometry, run_sequence
+    from .odometry import make_odometry, run_sequence
 
     config = _runtime_config(args)
     if args.step is not None:
@@ -67,7 +67,7 @@ def cmd_odometry(args: argparse.Namespace) -> int:
 
     from .registration.factory import make_registrar
 
-    odom = Odometry(make_registrar(config), config)
+    odom = make_odometry(make_registrar(config), config)
     run = run_sequence(odom, frames, total=n_used, progress=not args.quiet)
     for index, reason in run.rejected:
         print(f"frame {index * step}: rejected ({reason})", file=sys.stderr)
@@ -79,7 +79,8 @@ def cmd_odometry(args: argparse.Namespace) -> int:
     metrics = write_odometry_outputs(args.out, run.stamps_ns, run.poses, gt, source.Tr, run.frame_ms,
                                      extra={"backend": config.registration.backend, "step": step,
                                             "input": str(source.path), "input_frames": n_used,
-                                            "status_counts": run.status_counts()})
+                                            "status_counts": run.status_counts(),
+                                            "path_counts": run.status_counts(with_path=True)})
     print(format_metrics_table(metrics))
     print(f"wrote {Path(args.out).resolve()}/{{poses_kitti.txt, poses_tum.txt, metrics.json, trajectory.png}}")
     return 0
@@ -285,8 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--quiet", action="store_true")
     pp.set_defaults(func=cmd_pairs)
 
-    bm = sub.add_parser("benchmark", help="ours vs FPFH, KISS-ICP and small_gicp on the same data -> BENCHMARKS.md "
-                                          "(peers: pip install -r requirements-bench.txt)")
+    bm = sub.add_parser("benchmark", help="ours (both odometry strategies) vs FPFH, KISS-ICP and small_gicp on the "
+                                          "same data -> BENCHMARKS.md")
     bm.add_argument("--out", default="docs/BENCHMARKS.md")
     bm.add_argument("--work", default="results/benchmark", help="generated sequences and per-run outputs")
     bm.add_argument("--checkpoint", default=None, help="HD2Reg model (default: the one shipped in the package)")

@@ -65,8 +65,37 @@ class OdometryConfig(_Section):
     to 6.4 m / 9.4 deg, beyond the caps, hence the horizon.
     """
 
+    strategy: Literal["tracked", "every_frame"] = Field(
+        "tracked", description="tracked: every frame registered to a local map (KISS-ICP's voxel map and robust "
+                               "ICP from the motion model's prediction), HD2Reg at start-up, on every tracking "
+                               "rejection and as a check at keyframes; every_frame: the paper's pipeline on every "
+                               "consecutive pair")
     step: int = Field(1, ge=1, description="register every K-th frame (the node and the CLI select them; the "
                                            "motion model sees only the stamps)")
+    track_voxel_m: float = Field(1.0, gt=0.0, description="tracked: voxel of the local map; the scan is "
+                                                          "subsampled at 0.5x (map) and 1.5x (ICP) of it (KISS-ICP: "
+                                                          "max range / 100) [m]")
+    track_max_points_per_voxel: int = Field(20, ge=1, description="tracked: points kept per map voxel (bounds "
+                                                                  "the map with preprocess.max_range)")
+    track_gap_check_sec: float = Field(0.3, gt=0.0, description="tracked: a frame later than this after the "
+                                                                "last accepted one is tracked from a wide ICP "
+                                                                "kernel and checked by HD2Reg at once (a "
+                                                                "keyframe) [s]")
+    track_max_gap_sec: float = Field(1.5, gt=0.0, description="tracked: ... and beyond this HD2Reg places it "
+                                                              "(3 s let a wide ICP 5 m off through after the "
+                                                              "demo's start-up, where the prediction came from "
+                                                              "one 0.1 s interval) [s]")
+    keyframe_distance_m: float = Field(20.0, gt=0.0, description="tracked: a new keyframe (HD2Reg check of the "
+                                                                 "tracking) after this travel; 20 m halves the "
+                                                                 "checks of 10 m at the same drift on the held-out "
+                                                                 "sequences (0.04 / 0.21 % vs 0.05 / 0.25 %) [m]")
+    keyframe_rotation_deg: float = Field(30.0, gt=0.0, description="tracked: ... or after this rotation [deg]")
+    keyframe_interval_sec: float = Field(5.0, gt=0.0, description="tracked: ... or after this time [s]")
+    keyframe_check: Literal["async", "sync", "off"] = Field(
+        "async", description="tracked: the HD2Reg check at keyframes runs beside the tracking (async: the answer "
+                             "lands a few frames later, latency stays the tracking's), inline (sync: "
+                             "deterministic, that frame pays HD2Reg's time) or not at all; a disagreement "
+                             "beyond 3x the base tolerances is counted and re-anchors on the HD2Reg result")
     max_speed_mps: float = Field(50.0, gt=0.0, description="absolute limit: faster motion is implausible "
                                                            "(180 km/h; 5 m per frame at 10 Hz) [m/s]")
     max_angular_rate_dps: float = Field(90.0, gt=0.0, description="absolute limit: faster rotation is implausible "

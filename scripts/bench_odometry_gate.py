@@ -10,7 +10,8 @@ Prints per sequence and feed: accepted bad steps (``ok`` steps whose measured mo
 measured from, is > 0.5 m or > 2 deg off the ground truth), the worst ``ok`` step, status counts, drift
 (KITTI devkit via hd2reg_ros.eval.odometry_report), ATE and ms per frame; writes ``WORK/summary.json``.
 
-    .venv/bin/python scripts/bench_odometry_gate.py [--frames 100] [--work /tmp/bench_odometry_gate]
+    .venv/bin/python scripts/bench_odometry_gate.py [--frames 100] [--work /tmp/bench_odometry_gate] \
+        [--set odometry.strategy=every_frame ...]
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from hd2reg_ros.data.synthetic.world import generate_sequence
 from hd2reg_ros.eval.benchmark import HELD_OUT
 from hd2reg_ros.eval.odometry_report import write_odometry_outputs
 from hd2reg_ros.geometry.se3 import invert, rre_deg, rte_m
-from hd2reg_ros.odometry import OK, Odometry
+from hd2reg_ros.odometry import OK, make_odometry
 from hd2reg_ros.registration.factory import make_registrar
 
 BAD_M, BAD_DEG = 0.5, 2.0
@@ -43,13 +44,14 @@ def feeds(n: int, seed: int) -> dict[str, list[int]]:
 
 
 def run_feed(seq: KittiSequence, idx: list[int], registrar, config: Config, out: Path) -> dict:
-    odom = Odometry(registrar, config)
+    odom = make_odometry(registrar, config)
     steps, used = [], []
     for i in idx:
         step = odom.add(int(seq.times_ns[i]), seq.scan(i)[0])
         if step.T_world_frame is not None:
             steps.append(step)
             used.append(i)
+    odom.close()
     gt_all = seq.poses_lidar
     by_stamp = {s.stamp_ns: (k, s) for k, s in enumerate(steps)}
     errors, bad = [], []
@@ -65,7 +67,8 @@ def run_feed(seq: KittiSequence, idx: list[int], registrar, config: Config, out:
             bad.append({"frame": used[k], "from": used[a], "err_m": e[0], "err_deg": e[1], "reason": s.reason})
     counts: dict[str, int] = {}
     for s in steps:
-        counts[s.status] = counts.get(s.status, 0) + 1
+        key = f"{s.status}/{s.path}" if s.path else s.status
+        counts[key] = counts.get(key, 0) + 1
     if len(used) < len(idx):
         counts["rejected"] = len(idx) - len(used)
     poses = np.array([s.T_world_frame for s in steps])
@@ -77,6 +80,8 @@ def run_feed(seq: KittiSequence, idx: list[int], registrar, config: Config, out:
             "worst_ok_deg": max((e[1] for e in errors), default=0.0),
             "drift_t_pct": m.get("drift_t_pct"), "drift_r_deg_per_100m": m.get("drift_r_deg_per_100m"),
             "drift_lengths_m": m.get("drift_lengths_m"), "ate_m": m.get("ate_m"), "mean_ms": m.get("mean_ms"),
+            "p95_ms": float(np.percentile([s.processing_ms for s in steps], 95)),
+            "counters": dict(getattr(odom, "counters", {})),
             "reasons": sorted({s.reason.split(":")[0][:80] for s in steps if s.reason})}
 
 
@@ -86,9 +91,11 @@ def main() -> None:
     p.add_argument("--work", default="/tmp/bench_odometry_gate")
     p.add_argument("--feeds", nargs="*", help="subset of the feeds (default: all)")
     p.add_argument("--seeds", nargs="*", type=int, help="subset of the HELD_OUT seeds (default: all)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="configuration overrides, e.g. odometry.strategy=every_frame")
     args = p.parse_args()
     work = Path(args.work)
-    config = Config()
+    config = Config().with_overrides(dict(a.split("=", 1) for a in args.set))
     registrar = make_registrar(config)
     summary = {"config": config.odometry.model_dump(), "frames": args.frames, "sequences": {}}
     for k, (seed, style, flat) in enumerate(HELD_OUT):
@@ -110,7 +117,8 @@ def main() -> None:
                   f"| worst ok {r['worst_ok_m']:.3f} m / {r['worst_ok_deg']:.3f} deg | {r['status_counts']} | "
                   f"drift {r['drift_t_pct']:.2f} % / {r['drift_r_deg_per_100m']:.2f} deg/100m "
                   f"({r['drift_lengths_m'][0]}-{r['drift_lengths_m'][-1]} m) | ATE {r['ate_m']:.3f} m | "
-                  f"{r['mean_ms']:.0f} ms/frame | {time.perf_counter() - t0:.0f} s", flush=True)
+                  f"{r['mean_ms']:.0f} ms/frame (p95 {r['p95_ms']:.0f}) | {r['counters']} | "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)
             for b in r["bad"]:
                 print(f"    BAD frame {b['frame']} from {b['from']}: {b['err_m']:.2f} m / {b['err_deg']:.2f} deg "
                       f"({b['reason']})", flush=True)

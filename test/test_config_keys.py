@@ -1,7 +1,7 @@
 """Every key of the schema (and so of config/register_node.yaml) is read by the code path it documents.
 
 Each section's attribute reads are traced while the real pipelines run: the odometry over a few frames with each
-backend (HD2Reg with the shipped model), and pair registration with a prior. A key that nothing reads is a dead
+backend (HD2Reg with the shipped model) and each strategy, and pair registration with a prior. A key that nothing reads is a dead
 key and fails here. The ``node.*`` keys are traced through a node started in-process (test/ros).
 """
 
@@ -14,7 +14,7 @@ import yaml
 from config_trace import SECTIONS, trace_reads
 from hd2reg_ros.config import Config, flatten
 from hd2reg_ros.geometry.se3 import make_transform, transform_points
-from hd2reg_ros.odometry import Odometry
+from hd2reg_ros.odometry import make_odometry
 from hd2reg_ros.registration.factory import make_registrar
 from scene_helpers import structured_scene
 
@@ -34,13 +34,16 @@ def frames(n: int = 3):
 
 
 def run_core(config: Config) -> None:
-    odometry = Odometry(make_registrar(config), config)
-    clouds = []
-    for stamp, xyz in frames():
-        odometry.add(stamp, xyz)
-        clouds.append(xyz)
-    odometry.add(10**9, clouds[-1][:50])  # too few points: bridged by the prior (the rejection path)
-    odometry.registrar.register(clouds[1], clouds[0], initial_guess=np.eye(4))
+    registrar = make_registrar(config)
+    for strategy in ("every_frame", "tracked"):
+        odometry = make_odometry(registrar, config.with_overrides({"odometry.strategy": strategy}))
+        clouds = []
+        for stamp, xyz in frames(4):
+            odometry.add(stamp, xyz)
+            clouds.append(xyz)
+        odometry.add(10**9, clouds[-1][:50])  # too few points: bridged by the prior (the rejection path)
+        odometry.close()
+    registrar.register(clouds[1], clouds[0], initial_guess=np.eye(4))
 
 
 def test_the_tracer_sees_reads_and_only_reads(monkeypatch):

@@ -21,7 +21,7 @@ PROVIDERS = {
     "tqdm": "python3-tqdm", "matplotlib": "python3-matplotlib", "torch": "python3-torch",
     "open3d": "python3-open3d-pip", "rosbags": "python3-rosbags-pip",
     "small_gicp": NO_KEY,  # no rosdep key exists
-    "kiss_icp": NO_KEY,  # benchmark peer only (requirements-bench.txt)
+    "kiss_icp": NO_KEY,  # no rosdep key exists (the tracked odometry's map and ICP)
 }
 
 

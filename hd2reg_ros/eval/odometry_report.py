@@ -90,6 +90,7 @@ def format_metrics_table(metrics: dict) -> str:
         lines.append(f"  {label:<22} {fmt.format(v) if v is not None else 'n/a'}")
     if metrics.get("drift_lengths_m"):
         lines.append(f"  (drift over segments of {metrics['drift_lengths_m'][0]}..{metrics['drift_lengths_m'][-1]} m)")
-    if "status_counts" in metrics:
-        lines.append("  frame status: " + ", ".join(f"{k} {v}" for k, v in sorted(metrics["status_counts"].items())))
+    counts = metrics.get("path_counts") or metrics.get("status_counts")
+    if counts:
+        lines.append("  frame status: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     return "\n".join(lines)

@@ -6,7 +6,7 @@
   and GICP from identity for pairs.
 - Open3D FPFH + RANSAC (+ point-to-plane ICP): this project's ``fpfh`` backend.
 
-KISS-ICP is an optional benchmark extra (``requirements-bench.txt``); it is imported only here.
+KISS-ICP's full pipeline is imported only here (the tracked odometry uses its map and ICP: odometry/local_map.py).
 """
 
 from __future__ import annotations

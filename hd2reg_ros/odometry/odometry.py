@@ -35,14 +35,15 @@ The first motion after ``init`` has no twist to predict from and is judged on th
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
 from ..config import Config
 from ..geometry.se3 import invert
-from ..registration.preprocess import clean_cloud
+from ..registration.preprocess import CleanedCloud, clean_cloud
 from ..registration.result import RegistrationResult
 from . import gate
 from .motion_model import MotionModel, deviation
@@ -69,6 +70,7 @@ class OdometryStep:
     result: RegistrationResult | None = None
     processing_ms: float = 0.0
     anchor_stamp_ns: int | None = None  # ok: the frame this pose was measured from; else the anchor predicted from
+    path: str = ""  # what produced the pose: track (local map), register (the registrar), predict (motion model)
 
 
 @dataclass
@@ -88,7 +90,48 @@ class _Candidate:
     result: RegistrationResult
 
 
-class Odometry:
+class FrameTracker(ABC):
+    """What every tracker shares: ``add`` (timed) and the admission of a frame (stamp order, cleaning, enough
+    points). Subclasses set ``config``, ``bridge_sparse``, ``_rng``, ``_last_stamp`` and implement ``_add``."""
+
+    config: Config
+    bridge_sparse: bool
+
+    def add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
+        """Register one frame. xyz: (N, 3) sensor frame. Never raises for bad clouds; returns a status instead."""
+        t0 = time.perf_counter()
+        step = self._add(int(stamp_ns), xyz)
+        step.processing_ms = (time.perf_counter() - t0) * 1e3
+        return step
+
+    @abstractmethod
+    def _add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
+        """The step of one frame (``add`` times it)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Finish what runs beside the caller."""
+
+    def _admit(self, stamp_ns: int, xyz: np.ndarray, started: bool) -> CleanedCloud | OdometryStep:
+        """The cleaned cloud, or the ``rejected`` step: a stamp not after the last one, a malformed array, too few
+        points to start (or, without ``bridge_sparse``, at all)."""
+        if self._last_stamp is not None and stamp_ns <= self._last_stamp:
+            return OdometryStep(stamp_ns, REJECTED, None, None,
+                                f"stamp {stamp_ns} not after the previous frame's {self._last_stamp}")
+        try:
+            cloud = clean_cloud(xyz, self.config.preprocess, self._rng)
+        except ValueError as e:
+            return OdometryStep(stamp_ns, REJECTED, None, None, str(e))
+        if cloud.n_points < self.config.preprocess.min_points:
+            if not started:
+                return OdometryStep(stamp_ns, REJECTED, None, None,
+                                    f"too few points ({cloud.n_points}) to start the odometry")
+            if not self.bridge_sparse:
+                return OdometryStep(stamp_ns, REJECTED, None, None, f"too few points ({cloud.n_points})")
+        return cloud
+
+
+class Odometry(FrameTracker):
     """Frame-to-frame odometry over any registrar with ``prepare`` / ``register_prepared``."""
 
     def __init__(self, registrar: PreparedRegistrar, config: Config | None = None, bridge_sparse: bool = True):
@@ -112,36 +155,23 @@ class Odometry:
         self._bridged = 0  # consecutive frames published without an accepted measurement (diagnostics only)
         self._rng = np.random.default_rng(self.config.registration.seed)
 
+    def close(self) -> None:
+        """Nothing runs beside the caller here (the tracked strategy's keyframe check does)."""
+
     def reseed(self, seed: int) -> None:
         """Re-seed the cleaning cap's generator (``preprocess.max_points``) without restarting the trajectory."""
         self._rng = np.random.default_rng(seed)
 
-    def add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
-        """Register one frame. xyz: (N, 3) sensor frame. Never raises for bad clouds; returns a status instead."""
-        t0 = time.perf_counter()
-        step = self._add(int(stamp_ns), xyz)
-        step.processing_ms = (time.perf_counter() - t0) * 1e3
-        return step
-
     def _add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
-        if self._last_stamp is not None and stamp_ns <= self._last_stamp:
-            return OdometryStep(stamp_ns, REJECTED, None, None,
-                                f"stamp {stamp_ns} not after the previous frame's {self._last_stamp}")
-        try:
-            cloud = clean_cloud(xyz, self.config.preprocess, self._rng)
-        except ValueError as e:
-            return OdometryStep(stamp_ns, REJECTED, None, None, str(e))
+        cloud = self._admit(stamp_ns, xyz, started=self._anchor is not None)
+        if isinstance(cloud, OdometryStep):
+            return cloud
         too_few = cloud.n_points < self.config.preprocess.min_points
         if self._anchor is None:
-            if too_few:
-                return OdometryStep(stamp_ns, REJECTED, None, None,
-                                    f"too few points ({cloud.n_points}) to start the odometry")
             self._last_stamp = stamp_ns
             self._anchor = _Anchor(stamp_ns, self.registrar.prepare(cloud.xyz), np.eye(4))
             self._last_pose = np.eye(4)
             return OdometryStep(stamp_ns, INIT, np.eye(4), np.eye(4))
-        if too_few and not self.bridge_sparse:
-            return OdometryStep(stamp_ns, REJECTED, None, None, f"too few points ({cloud.n_points})")
 
         c = self.config.odometry
         self._last_stamp = stamp_ns
@@ -199,7 +229,7 @@ class Odometry:
         step = OdometryStep(stamp_ns, OK, pose, invert(self._last_pose) @ pose,
                             f"confirmed the large correction at {cand.stamp_ns} ({dev_m:.2f} m / {dev_deg:.1f} deg "
                             f"from the prediction): anchor -> it -> this frame closes", onward, 0.0,
-                            self._anchor.stamp_ns)
+                            self._anchor.stamp_ns, "register")
         self.motion.update(T_on, cand.stamp_ns, stamp_ns)
         self._set_anchor(stamp_ns, prepared, pose)
         return step
@@ -208,7 +238,7 @@ class Odometry:
                 reason: str) -> OdometryStep:
         pose = self._anchor.T_world @ T
         step = OdometryStep(stamp_ns, OK, pose, invert(self._last_pose) @ pose, reason.rstrip("; "), result, 0.0,
-                            anchor_ns)
+                            anchor_ns, "register")
         self.motion.update(T, anchor_ns, stamp_ns)
         self._set_anchor(stamp_ns, prepared, pose)
         return step
@@ -229,11 +259,11 @@ class Odometry:
         self._last_pose = pose
         self._bridged += 1
         if self.motion.within_horizon(self.config.odometry, dt):
-            return OdometryStep(stamp_ns, BRIDGED, pose, rel, reason, result, 0.0, anchor_ns)
+            return OdometryStep(stamp_ns, BRIDGED, pose, rel, reason, result, 0.0, anchor_ns, "predict")
         reason = f"{reason} ({dt:.2f} s without an accepted measurement, beyond max_bridge_sec)"
         if prepared is not None:
             self._set_anchor(stamp_ns, prepared, pose)
-        return OdometryStep(stamp_ns, LOST, pose, rel, reason, result, 0.0, anchor_ns)
+        return OdometryStep(stamp_ns, LOST, pose, rel, reason, result, 0.0, anchor_ns, "predict")
 
 
 @dataclass
@@ -246,10 +276,14 @@ class SequenceRun:
     statuses: list[str]
     kept: np.ndarray  # (M,) indices into the input frames
     rejected: list[tuple[int, str]]  # (input index, reason) of frames without a pose
+    paths: list[str] = field(default_factory=list)  # (M,) OdometryStep.path of each pose
+    anchors_ns: list[int | None] = field(default_factory=list)  # (M,) OdometryStep.anchor_stamp_ns of each pose
 
-    def status_counts(self) -> dict[str, int]:
+    def status_counts(self, with_path: bool = False) -> dict[str, int]:
+        """Frames per status (``with_path``: per status/path, e.g. ``ok/track``)."""
         counts: dict[str, int] = {}
-        for s in self.statuses:
+        labels = [f"{s}/{p}" if p else s for s, p in zip(self.statuses, self.paths)] if with_path else self.statuses
+        for s in labels:
             counts[s] = counts.get(s, 0) + 1
         if self.rejected:
             counts[REJECTED] = len(self.rejected)
@@ -260,7 +294,7 @@ def run_sequence(odometry: Odometry, frames, total: int | None = None, progress:
     """Feed ``(stamp_ns, xyz)`` frames through ``odometry`` with a tqdm bar; nothing is dropped silently."""
     from tqdm import tqdm
 
-    stamps, poses, times, statuses, kept, rejected = [], [], [], [], [], []
+    stamps, poses, times, statuses, kept, rejected, paths, anchors = [], [], [], [], [], [], [], []
     bar = tqdm(frames, total=total, disable=not progress, unit="frame", desc="odometry")
     for i, (stamp_ns, xyz) in enumerate(bar):
         step = odometry.add(stamp_ns, xyz)
@@ -271,7 +305,12 @@ def run_sequence(odometry: Odometry, frames, total: int | None = None, progress:
         poses.append(step.T_world_frame)
         times.append(step.processing_ms)
         statuses.append(step.status)
+        paths.append(step.path)
+        anchors.append(step.anchor_stamp_ns)
         kept.append(i)
-        bar.set_postfix(status=step.status, ms=f"{step.processing_ms:.0f}")
+        bar.set_postfix(status=f"{step.status}/{step.path}" if step.path else step.status,
+                        ms=f"{step.processing_ms:.0f}")
+    odometry.close()
     return SequenceRun(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4),
-                       np.array(times), statuses, np.array(kept, dtype=np.int64), rejected)
+                       np.array(times), statuses, np.array(kept, dtype=np.int64), rejected, paths,
+                       anchors)

@@ -30,11 +30,12 @@ def clean_cloud(xyz: np.ndarray, config: PreprocessConfig, rng: np.random.Genera
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"expected an (N, 3) point array, got shape {xyz.shape}")
     xyz = xyz.astype(np.float64, copy=False)
-    finite = np.all(np.isfinite(xyz), axis=1)
-    r = np.linalg.norm(np.where(finite[:, None], xyz, 0.0), axis=1)
-    in_range = finite & (r >= config.min_range) & (r <= config.max_range)
+    r2 = np.einsum("ij,ij->i", xyz, xyz)  # one pass; a NaN or inf row compares False below
+    in_range = (r2 >= config.min_range ** 2) & (r2 <= config.max_range ** 2)
+    suspect = ~np.isfinite(r2)  # non-finite rows, or finite ones whose square overflowed
+    n_nonfinite = int((~np.all(np.isfinite(xyz[suspect]), axis=1)).sum()) if suspect.any() else 0
     out = xyz[in_range]
     if config.max_points and len(out) > config.max_points:
         rng = rng if rng is not None else np.random.default_rng(0)
         out = out[np.sort(rng.choice(len(out), config.max_points, replace=False))]
-    return CleanedCloud(out, len(xyz), int((~finite).sum()), int((finite & ~in_range).sum()))
+    return CleanedCloud(out, len(xyz), n_nonfinite, len(xyz) - n_nonfinite - int(in_range.sum()))

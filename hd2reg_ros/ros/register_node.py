@@ -1,7 +1,10 @@
 """``register_node``: LiDAR frames (consecutive or pairs) in, odometry / transforms out, from a worker thread.
 
-Thin over the core: the subscription callback only decodes, validates and enqueues; one worker thread runs
-``Odometry.add`` and publishes. The ROS side spins a SingleThreadedExecutor (the MultiThreadedExecutor's latency is
+Thin over the core: the subscription callback only decodes, validates and enqueues; one worker thread runs the
+tracker of ``odometry.strategy`` (``make_odometry``: ``tracked`` by default, whose keyframe checks run on a thread
+of their own, or ``every_frame``) and publishes; ``/diagnostics`` carries its path of the last frame
+(``last_path``, e.g. ``ok/track``) and counters (``odometry_*``: tracked frames, registrar calls, keyframe checks
+and disagreements). The ROS side spins a SingleThreadedExecutor (the MultiThreadedExecutor's latency is
 erratic on this stack, see docs). Every parameter is declared from the core schema (``hd2reg_ros.config``), named
 ``group.key``, so the YAML in ``config/`` is the same file the CLI reads.
 
@@ -90,7 +93,7 @@ from std_srvs.srv import Trigger
 from ..config import Config, bounds, describe, flatten
 from ..data.pointcloud2 import PointCloud2Error, decode_msg
 from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
-from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep
+from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep, TrackedOdometry, make_odometry
 from ..registration.factory import make_registrar, registrar_config_problem
 from ..registration.preprocess import clean_cloud
 from .sync import ApproximateTimeSync
@@ -105,6 +108,9 @@ READ_ONLY_PREFIXES = ("node.", "registration.backend")
 READ_ONLY_NOTE = " [read-only: read once at start-up; restart the node to change it]"
 # The registrar is built from these (the model is loaded once): a change rebuilds it in the worker.
 REBUILD_KEYS = ("hd2reg.checkpoint", "hd2reg.device")
+# Keys the tracker is built from (the local map's shape): a change builds a new one and restarts the odometry.
+TRACKER_KEYS = ("odometry.strategy", "odometry.track_voxel_m", "odometry.track_max_points_per_voxel",
+                "preprocess.max_range", "registration.threads")
 # Keys of a backend's per-frame preparation: the odometry's anchor frame was prepared with the old value, so a
 # change restarts the odometry (the next frame becomes the new origin) rather than mix two preparations.
 RESTART_KEYS = {"fpfh": ("fpfh.voxel_size", "fpfh.normal_radius", "fpfh.feature_radius", "fpfh.icp_voxel_size"),
@@ -283,6 +289,7 @@ class RegisterNode(Node):
         nc = self.config.node
         self.odometry = self._new_odometry(make_registrar(self.config), self.config)
         self.T_base_lidar = transform_from_pose(nc.extrinsic_base_lidar[:3], nc.extrinsic_base_lidar[3:])
+        self._last_path = ""  # status/path of the last odometry step (diagnostics)
         self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0, "skipped": 0, "resets": 0,
                          "parameter_updates": 0, "registrar_rebuilds": 0, "rebuild_failures": 0}
         self.reject_reasons: dict[str, int] = {}  # by kind (reason_key), at most MAX_REASON_KEYS + "other"
@@ -363,11 +370,15 @@ class RegisterNode(Node):
         return Config().with_overrides({k: (list(v) if isinstance(v, (tuple, np.ndarray)) else v)
                                         for k, v in flat.items()})
 
-    @staticmethod
-    def _new_odometry(registrar, config: Config) -> Odometry:
-        # bridge_sparse=False: a cloud with too few usable points is rejected (counted, no output), not bridged by
-        # the prior; the odometry cleans each cloud once and reports it.
-        return Odometry(registrar, config, bridge_sparse=False)
+    def _new_odometry(self, registrar, config: Config) -> Odometry | TrackedOdometry:
+        """``odometry.strategy``'s tracker; the one it replaces finishes its keyframe check first.
+
+        bridge_sparse=False: a cloud with too few usable points is rejected (counted, no output), not bridged by
+        the prior; the odometry cleans each cloud once and reports it."""
+        old = getattr(self, "odometry", None)
+        if old is not None:
+            old.close()
+        return make_odometry(registrar, config, bridge_sparse=False)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Executor thread: validate only (fast, no model loading); the worker applies before its next frame.
@@ -472,6 +483,8 @@ class RegisterNode(Node):
                   "queue_peak": str(self._queue.peak), **self._latency_values(), "rss_mb": f"{rss_mb():.0f}",
                   "last_error": self.last_error,
                   **{k: str(v) for k, v in self.counters.items()},
+                  "strategy": config.odometry.strategy, "last_path": self._last_path,
+                  **{f"odometry_{k}": str(v) for k, v in getattr(self.odometry, "counters", {}).items()},
                   **{f"reject: {k}": str(v) for k, v in sorted(self.reject_reasons.items())},
                   **{f"sync_{k}": str(v) for k, v in self.sync.stats.as_dict().items()}}
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: registration", hardware_id="hd2reg_ros",
@@ -570,6 +583,9 @@ class RegisterNode(Node):
                 return
         if not restart and any(k in changed for k in RESTART_KEYS[backend]):
             restart = "FPFH preparation changed"
+        if not restart and any(k in changed for k in TRACKER_KEYS):
+            self.odometry = self._new_odometry(self.odometry.registrar, new)
+            restart = "odometry strategy or local map changed"
         self.config = new
         self.odometry.config = new
         self.odometry.registrar.config = new
@@ -611,6 +627,7 @@ class RegisterNode(Node):
         # usable points ("too few points (N)") instead of bridging it: the node only publishes poses that some
         # measurement supports.
         step = self.odometry.add(frame.stamp_ns, _xyz64(frame))
+        self._last_path = f"{step.status}/{step.path}" if step.path else step.status
         if step.status == REJECTED:
             self._reject(step.reason)
             return
@@ -690,6 +707,7 @@ class RegisterNode(Node):
     def stop(self) -> None:
         self._stop.set()
         self._worker.join(timeout=2.0)
+        self.odometry.close()
 
 
 def _fill_transform(msg: TransformStamped, T: np.ndarray) -> None:

@@ -88,8 +88,7 @@ def test_preprocess_key_applies_from_the_next_frame_and_each_cloud_is_cleaned_on
 
     from hd2reg_ros.odometry import Odometry
 
-    odometry_module = importlib.import_module(Odometry.__module__)  # the module that calls clean_cloud
-
+    odometry_module = importlib.import_module(Odometry.__module__)  # where every tracker cleans (FrameTracker)
     monkeypatch.setattr(odometry_module, "clean_cloud", counting)
     monkeypatch.setattr(rn, "clean_cloud", counting)
     node = ros()
@@ -114,7 +113,7 @@ def test_too_few_points_after_the_first_frame_is_rejected_not_bridged(ros):
     assert wait_for(lambda: node.counters["processed"] == 2)
     usable = clean_cloud(scene[:500], node.config.preprocess).n_points
     assert node.reject_reasons == {"too few points": 1} and node.last_error == f"too few points ({usable})"
-    assert node.odometry._bridged == 0 and node.odometry._index == 0  # the odometry's state is untouched
+    assert node.odometry.counters["frames"] == 0 and not node.odometry.motion.known  # its state is untouched
 
 
 def test_seed_applies_from_the_next_frame_without_a_restart(ros):
