@@ -54,6 +54,8 @@ def cmd_odometry(args: argparse.Namespace) -> int:
     config = _runtime_config(args)
     if args.step is not None:
         config = config.with_overrides({"odometry.step": args.step})
+    if args.strategy is not None:
+        config = config.with_overrides({"odometry.strategy": args.strategy})
     step = config.odometry.step
     source = open_sequence(args.input, args.topic)
     for note in source.notes:
@@ -78,6 +80,7 @@ def cmd_odometry(args: argparse.Namespace) -> int:
         gt = invert(gt[0]) @ gt if len(gt) else gt  # origin at the first kept frame, like the estimate
     metrics = write_odometry_outputs(args.out, run.stamps_ns, run.poses, gt, source.Tr, run.frame_ms,
                                      extra={"backend": config.registration.backend, "step": step,
+                                            "strategy": config.odometry.strategy,
                                             "input": str(source.path), "input_frames": n_used,
                                             "status_counts": run.status_counts(),
                                             "path_counts": run.status_counts(with_path=True)})
@@ -259,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--backend", choices=["fpfh", "hd2reg"], default="hd2reg")
     o.add_argument("--checkpoint", default=None, help="HD2Reg model (default: the one shipped in the package)")
     o.add_argument("--step", type=int, default=None, help="register every K-th frame (default: config)")
+    o.add_argument("--strategy", choices=["tracked", "every_frame"], default=None,
+                   help="odometry.strategy (default: config, tracked)")
     o.add_argument("--config", default=None, help="YAML configuration (plain or ROS parameter layout)")
     o.add_argument("--topic", default=None, help="PointCloud2 topic of a bag (auto-detected when unique)")
     o.add_argument("--max-frames", type=int, default=0, help="stop after this many registered frames")

@@ -43,6 +43,7 @@ def test_odometry_on_bag_writes_all_outputs(sequence, capsys):
     assert KEYS <= set(metrics)
     assert metrics["frames"] == FRAMES and metrics["backend"] == "fpfh"
     assert metrics["status_counts"] == {"init": 1, "ok": FRAMES - 1}
+    assert metrics["strategy"] == "tracked" and metrics["path_counts"] == {"init": 1, "ok/track": FRAMES - 1}
     assert metrics["rpe_t_m"] < 0.05 and metrics["ate_m"] < 0.3
     assert (out / "trajectory.png").stat().st_size > 1000
     stamps, poses = read_tum_poses(out / "poses_tum.txt")
@@ -119,3 +120,13 @@ def test_pairs_protocol_writes_metrics(sequence, tmp_path):
     assert {"pairs", "rr", "rre_deg_mean", "rte_m_mean", "rre_deg_median", "rte_m_median", "mean_ms"} <= set(metrics)
     assert metrics["pairs"] == 2 and metrics["rr"] == 1.0
     assert len((out / "pairs.csv").read_text().splitlines()) == 3
+
+
+def test_the_strategy_flag_selects_the_every_frame_pipeline(sequence):
+    root, seq = sequence
+    out = root / "odom_every_frame"
+    assert main(["odometry", str(seq), "--out", str(out), "--backend", "fpfh", "--strategy", "every_frame",
+                 "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["strategy"] == "every_frame"
+    assert metrics["path_counts"] == {"init": 1, "ok/register": FRAMES - 1}

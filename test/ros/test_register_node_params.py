@@ -222,3 +222,18 @@ def test_every_node_key_is_read_by_the_node(ros, monkeypatch):
     ros(**{"node.offline": False})
     keys = {k for k in flatten(Config()) if k.startswith("node.")}
     assert keys - reads == set(), f"node keys the node never reads: {sorted(keys - reads)}"
+
+
+def test_the_strategy_key_builds_a_new_tracker_and_restarts(ros):
+    from hd2reg_ros.odometry import Odometry, TrackedOdometry
+
+    node = ros()
+    assert isinstance(node.odometry, TrackedOdometry)  # the default
+    registrar = node.odometry.registrar
+    assert set_param(node, "odometry.strategy", "every_frame").successful
+    assert wait_for(lambda: node.counters["parameter_updates"] == 1)
+    assert isinstance(node.odometry, Odometry) and node.odometry.registrar is registrar  # the model is kept
+    assert node.counters["resets"] == 1 and node.config.odometry.strategy == "every_frame"
+    assert set_param(node, "odometry.keyframe_distance_m", 30.0).successful  # read per frame: no new tracker
+    assert wait_for(lambda: node.counters["parameter_updates"] == 2)
+    assert node.counters["resets"] == 1
