@@ -38,8 +38,9 @@ demo: $(STAMP)
 	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_LOG_DIR=$(CURDIR)/$(DEMO)/ros_log \
 	  $(BIN)/hd2reg replay $(DEMO)/bag --out $(DEMO)/node_$(BACKEND) --as-fast-as-processed --spawn-node \
 	  --backend $(BACKEND) --params-file config/register_node.yaml
-	@echo "== live replay: the bag at rate 1 into the default (live) config =="
+	@echo "== live replay: the bag at rate 1 into the default (live) config, Fast DDS profile for large clouds =="
 	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_LOG_DIR=$(CURDIR)/$(DEMO)/ros_log \
+	  FASTRTPS_DEFAULT_PROFILES_FILE=$(CURDIR)/config/fastdds_large_clouds.xml \
 	  $(BIN)/hd2reg replay $(DEMO)/bag --out $(DEMO)/node_$(BACKEND)_live --rate 1 --spawn-node \
 	  --backend $(BACKEND) --params-file config/register_node.yaml
 
