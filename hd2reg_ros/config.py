@@ -88,7 +88,8 @@ class OdometryConfig(_Section):
     keyframe_distance_m: float = Field(20.0, gt=0.0, description="tracked: a new keyframe (HD2Reg check of the "
                                                                  "tracking) after this travel; 20 m halves the "
                                                                  "checks of 10 m at the same drift on the held-out "
-                                                                 "sequences (0.04 / 0.21 % vs 0.05 / 0.25 %) [m]")
+                                                                 "sequences (scripts/bench_odometry_gate.py --set "
+                                                                 "odometry.keyframe_distance_m=10) [m]")
     keyframe_rotation_deg: float = Field(30.0, gt=0.0, description="tracked: ... or after this rotation [deg]")
     keyframe_interval_sec: float = Field(5.0, gt=0.0, description="tracked: ... or after this time [s]")
     keyframe_check: Literal["async", "sync", "off"] = Field(

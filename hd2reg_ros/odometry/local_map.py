@@ -3,11 +3,11 @@
 Scan-to-model tracking from the motion model's prediction, through the ``kiss-icp`` package's compiled core
 (voxel hash map bounded to ``preprocess.max_range`` around the sensor, at most ``track_max_points_per_voxel``
 points per voxel; ICP with a Geman-McClure kernel and KISS-ICP's adaptive threshold). Chosen by measurement over
-small_gicp 1.0.1's scan-to-model (GICP against a keyframe KdTree map, VGICP against its GaussianVoxelMap): on both
-held-out benchmark sequences (seeds 990, 991, every frame, prediction from the constant twist) those diverged
-within 40 frames, their Levenberg-Marquardt stopping after 1-2 iterations with the cost above the ground truth's
-and the constant-twist prediction carrying the residual into the next frame; KISS-ICP's core tracked both
-(0.63 % / 0.83 % drift, 31 / 58 ms per frame on the session-5 Xeon). Nothing is hand-written here but the wiring.
+small_gicp 1.0.1's scan-to-model (``scripts/bench_tracking_variants.py``, both held-out benchmark sequences, every
+frame, constant-velocity prediction): VGICP on its GaussianVoxelMap diverged at frames 42 and 45 (its
+Levenberg-Marquardt stops after 1-2 iterations above the ground truth's cost and the prediction carries the
+residual into the next frame), KISS-ICP's core tracked both (0.57 m / 0.06 m off after 100 frames without any
+HD2Reg check). Nothing is hand-written here but the wiring.
 
 Degeneracy (a flat road with nothing beside it leaves the along-road translation free): the point-to-plane
 information of the aligned ICP points with their own normals (registration/degeneracy.py).
@@ -25,9 +25,9 @@ from ..config import Config
 from ..registration.degeneracy import degeneracy_reason, point_to_plane_information
 
 DEGENERACY_POINTS = 600
-# KISS-ICP's adaptive threshold starts at 2 m, for an unknown start; here the registrar measured the first motion
-# and the motion model predicts from the stamps: 0.5 m gave the lowest ATE on the held-out sequences (0.022 /
-# 0.036 m vs 0.045 / 0.054 m at 2 m) and RPE 2.4 vs 4.1 cm over the first 8 frames of a VLP-32 sequence.
+# KISS-ICP's adaptive threshold starts at 2 m, for an unknown start; here the first motion is measured
+# (first_motion, checked by the registrar) and the motion model predicts from the stamps, so the kernel starts at
+# the tracking noise's scale; a 2 m kernel on a one-scan map of a flat road is loose for the first frames.
 INITIAL_SIGMA_M = 0.5
 FIRST_MOTION_INLIERS = 0.5  # share of the subsampled scan GICP must match for a first motion
 
@@ -51,10 +51,11 @@ def _normals(points: np.ndarray, k: int = 10) -> np.ndarray:
 
 def first_motion(target_xyz: np.ndarray, source_xyz: np.ndarray, threads: int = 0) -> tuple[np.ndarray, str]:
     """(T_target_source, reason or '') by small_gicp GICP scan to scan from the identity, for the first motion of
-    a trajectory, when no velocity is known to predict from: 0.3-6 cm / 0.01-0.02 deg off on the first pair of the
-    three held-out / demo sequences (0.9-1.4 m, 10 Hz) in 100-150 ms, where the registrar needs ~1.3 s and ICP onto
-    the one-scan map from the identity settles short (0.45 of 1.43 m). Only for consecutive frames of a fast
-    sensor (the caller checks the interval); the registrar checks the result at once."""
+    a trajectory, when no velocity is known to predict from: 0.3 cm and 0.0 cm off on the first pair of the two
+    held-out sequences (0.87 and 1.43 m at 10 Hz), where ICP onto the one-scan map from the identity settles at
+    0.23 of the 1.43 m (``scripts/bench_tracking_variants.py``) and the registrar needs ~1.3 s. Only for
+    consecutive frames of a fast sensor (the caller checks the interval); the registrar checks the result at once.
+    """
     import small_gicp
 
     result = small_gicp.align(np.asarray(target_xyz, dtype=np.float64), np.asarray(source_xyz, dtype=np.float64),

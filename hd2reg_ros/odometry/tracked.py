@@ -23,8 +23,9 @@
 - ``predict``: rejected frames are bridged by the prediction within ``max_bridge_sec``, ``lost`` beyond, as in
   ``every_frame``; a lost frame re-anchors where ICP onto the local map from the prediction puts it (wide then
   fine, inside the prediction's tolerance, constraining geometry), else at the prediction with a new map. Lost
-  either way (nothing independent confirmed it); the frames after it track from it. On the 2 s hole of the
-  held-out urban sequence (HD2Reg cannot register the 18 m across it) this took the drift from 1.9 % to 0.1 %.
+  either way (nothing independent confirmed it); the frames after it track from it. Across the 2 s hole of the
+  held-out urban sequence (HD2Reg cannot register the 18 m across it): drift 0.52 % where every_frame, re-anchored
+  at the prediction, has 1.95 % (docs/BENCHMARKS.md).
 
 Keyframes (every ``keyframe_distance_m`` of travel, ``keyframe_rotation_deg`` of rotation or
 ``keyframe_interval_sec``): the registrar registers the new keyframe onto the previous one and compares with the tracked motion between them. An accepted result re-anchors the keyframe
