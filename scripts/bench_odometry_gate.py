@@ -28,20 +28,10 @@ from hd2reg_ros.data.kitti import KittiSequence
 from hd2reg_ros.data.synthetic.world import generate_sequence
 from hd2reg_ros.eval.benchmark import HELD_OUT
 from hd2reg_ros.eval.odometry_report import write_odometry_outputs
-from hd2reg_ros.geometry.se3 import invert, rre_deg, rte_m
-from hd2reg_ros.odometry import OK, make_odometry
+from hd2reg_ros.eval.odometry_feeds import BAD_DEG, BAD_M, feed_indices, step_errors
+from hd2reg_ros.geometry.se3 import invert
+from hd2reg_ros.odometry import make_odometry
 from hd2reg_ros.registration.factory import make_registrar
-
-BAD_M, BAD_DEG = 0.5, 2.0
-
-
-def feeds(n: int, seed: int) -> dict[str, list[int]]:
-    rng = np.random.default_rng(seed)
-    hole = set(range(n // 2 - 10, n // 2 + 10))  # 20 frames: 2 s at 10 Hz
-    dropped = [i for i in range(n) if i == 0 or (i not in hole and rng.random() > 0.3)]
-    return {"every 5th": list(range(0, n, 5)), "every 10th": list(range(0, n, 10)), "drops + 2 s hole": dropped,
-            "every frame": list(range(n))}
-
 
 def run_feed(seq: KittiSequence, idx: list[int], registrar, config: Config, out: Path) -> dict:
     odom = make_odometry(registrar, config)
@@ -53,31 +43,25 @@ def run_feed(seq: KittiSequence, idx: list[int], registrar, config: Config, out:
             used.append(i)
     odom.close()
     gt_all = seq.poses_lidar
-    by_stamp = {s.stamp_ns: (k, s) for k, s in enumerate(steps)}
-    errors, bad = [], []
-    for k, s in enumerate(steps):
-        if s.status != OK:
-            continue
-        a, anchor = by_stamp[s.anchor_stamp_ns]
-        est = invert(anchor.T_world_frame) @ s.T_world_frame
-        gt = invert(gt_all[used[a]]) @ gt_all[used[k]]
-        e = (rte_m(est, gt), rre_deg(est, gt))
-        errors.append(e)
-        if e[0] > BAD_M or e[1] > BAD_DEG:
-            bad.append({"frame": used[k], "from": used[a], "err_m": e[0], "err_deg": e[1], "reason": s.reason})
+    stamps = np.array([s.stamp_ns for s in steps])
+    poses = np.array([s.T_world_frame for s in steps])
+    reason = {s.stamp_ns: s.reason for s in steps}
+    errors = step_errors(stamps, poses, gt_all, np.asarray(used), [s.status for s in steps],
+                         [s.anchor_stamp_ns for s in steps])
+    bad = [{**e, "reason": reason[int(seq.times_ns[e["frame"]])]} for e in errors
+           if e["err_m"] > BAD_M or e["err_deg"] > BAD_DEG]
     counts: dict[str, int] = {}
     for s in steps:
         key = f"{s.status}/{s.path}" if s.path else s.status
         counts[key] = counts.get(key, 0) + 1
     if len(used) < len(idx):
         counts["rejected"] = len(idx) - len(used)
-    poses = np.array([s.T_world_frame for s in steps])
     gt = invert(gt_all[used[0]]) @ gt_all[used]
-    m = write_odometry_outputs(out, np.array([s.stamp_ns for s in steps]), poses, gt, seq.Tr,
+    m = write_odometry_outputs(out, stamps, poses, gt, seq.Tr,
                                np.array([s.processing_ms for s in steps]))
     return {"frames": len(idx), "accepted_bad_steps": len(bad), "bad": bad, "status_counts": counts,
-            "worst_ok_m": max((e[0] for e in errors), default=0.0),
-            "worst_ok_deg": max((e[1] for e in errors), default=0.0),
+            "worst_ok_m": max((e["err_m"] for e in errors), default=0.0),
+            "worst_ok_deg": max((e["err_deg"] for e in errors), default=0.0),
             "drift_t_pct": m.get("drift_t_pct"), "drift_r_deg_per_100m": m.get("drift_r_deg_per_100m"),
             "drift_lengths_m": m.get("drift_lengths_m"), "ate_m": m.get("ate_m"), "mean_ms": m.get("mean_ms"),
             "p95_ms": float(np.percentile([s.processing_ms for s in steps], 95)),
@@ -107,7 +91,7 @@ def main() -> None:
                               style=style, flat_ground=flat, progress=False)
         seq = KittiSequence(seq_dir)
         label = f"seed {seed} ({style}{', flat' if flat else ''})"
-        for name, idx in feeds(len(seq), seed).items():
+        for name, idx in feed_indices(len(seq), seed).items():
             if args.feeds and name not in args.feeds:
                 continue
             t0 = time.perf_counter()

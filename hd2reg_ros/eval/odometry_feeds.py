@@ -25,9 +25,9 @@ def feed_indices(n: int, seed: int) -> dict[str, list[int]]:
             "drops + 2 s hole": dropped}
 
 
-def bad_steps(stamps_ns: np.ndarray, poses: np.ndarray, gt: np.ndarray, frames: np.ndarray,
-              statuses: list[str] | None = None, anchors_ns: list[int | None] | None = None) -> list[dict]:
-    """The bad steps of one run.
+def step_errors(stamps_ns: np.ndarray, poses: np.ndarray, gt: np.ndarray, frames: np.ndarray,
+                statuses: list[str] | None = None, anchors_ns: list[int | None] | None = None) -> list[dict]:
+    """The error of every ``ok`` step (every step of a peer) from the frame it was measured from.
 
     stamps_ns, poses (M, 4, 4), frames (M,) input indices of the outputs; gt: (N, 4, 4) poses of every input
     frame. statuses / anchors_ns: per output (ours); without them every step from the previous output counts."""
@@ -39,7 +39,13 @@ def bad_steps(stamps_ns: np.ndarray, poses: np.ndarray, gt: np.ndarray, frames: 
         a = index.get(int(anchors_ns[k]), k - 1) if anchors_ns is not None and anchors_ns[k] is not None else k - 1
         est = invert(poses[a]) @ poses[k]
         ref = invert(gt[frames[a]]) @ gt[frames[k]]
-        e_m, e_deg = rte_m(est, ref), rre_deg(est, ref)
-        if e_m > BAD_M or e_deg > BAD_DEG:
-            out.append({"frame": int(frames[k]), "from": int(frames[a]), "err_m": e_m, "err_deg": e_deg})
+        out.append({"frame": int(frames[k]), "from": int(frames[a]), "err_m": rte_m(est, ref),
+                    "err_deg": rre_deg(est, ref)})
     return out
+
+
+def bad_steps(stamps_ns: np.ndarray, poses: np.ndarray, gt: np.ndarray, frames: np.ndarray,
+              statuses: list[str] | None = None, anchors_ns: list[int | None] | None = None) -> list[dict]:
+    """The steps of ``step_errors`` more than ``BAD_M`` or ``BAD_DEG`` off."""
+    return [e for e in step_errors(stamps_ns, poses, gt, frames, statuses, anchors_ns)
+            if e["err_m"] > BAD_M or e["err_deg"] > BAD_DEG]

@@ -392,7 +392,7 @@ class TrackedOdometry(FrameTracker):
         self._apply_check(new, old, future.result())
 
     def _wait_pending(self) -> None:
-        if getattr(self, "_pending", None) is not None:
+        if self._pending is not None:
             future, _, _ = self._pending
             self._pending = None
             future.result()
