@@ -29,7 +29,7 @@ register_node:
       keypoints: 2000
       respread_saliency: false
       mutual: false
-      ransac: open3d
+      ransac: numpy
       ransac_distance: 0.6
       ransac_max_iterations: 50000
       ransac_confidence: 0.9999

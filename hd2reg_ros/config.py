@@ -178,8 +178,10 @@ class HD2RegConfig(_Section):
     keypoints: int = Field(2000, ge=10, description="high-level keypoints sampled per cloud, p ~ O * S^H")
     respread_saliency: bool = Field(False, description="re-spread S^H per cloud as the released code does")
     mutual: bool = Field(False, description="mutual nearest F^H matches only")
-    ransac: Literal["open3d", "numpy"] = Field("open3d", description="coarse RANSAC: Open3D's or the vectorised "
-                                                                    "numpy one (both refit on their inliers)")
+    ransac: Literal["open3d", "numpy"] = Field("numpy", description="coarse RANSAC: the vectorised numpy one "
+                                                                   "(same RR, ~35 % less time: scripts/"
+                                                                   "bench_registration.py --sweep) or Open3D's; "
+                                                                   "both refit on their inliers")
     ransac_distance: float = Field(0.6, gt=0.0, description="coarse RANSAC inlier distance [m]")
     ransac_max_iterations: int = Field(50_000, ge=100, description="coarse RANSAC iteration cap")
     ransac_confidence: float = Field(0.9999, gt=0.0, lt=1.0, description="coarse RANSAC stop confidence")

@@ -1,4 +1,4 @@
-"""Measure the HD2Reg registration settings that have a default to choose, on held-out synthetic data.
+"""Measure the HD2Reg registration: the settings that have a default to choose, and where the time goes.
 
 1. ``--sweep``: KITTI-protocol pairs (~10 m apart) of the held-out benchmark sequences (seeds 990/991, the same ones
    ``hd2reg benchmark`` uses) for each keypoint count x RANSAC implementation: RR, mean/median RRE and RTE, time
@@ -6,8 +6,15 @@
 2. ``--odometry``: time per frame of consecutive-frame odometry with and without the per-frame encoder reuse
    (``norm: cloud_instance`` lets a frame be encoded once; the stacked ``instance`` norm cannot), with the stage
    breakdown. The reuse is a timing question, so the same weights run with both norms.
+3. ``--stages``: the stage breakdown of no-init pairs (the same held-out KITTI-protocol pairs; HD2Reg and Open3D
+   FPFH + RANSAC + ICP alternating pair by pair in the same run), every_frame odometry ms/frame, and
+   ``hd2reg register SRC TGT`` from the shell (wall time and peak RSS of the process). ``--stages-json`` keeps
+   the numbers; ``--before OLD.json`` puts an earlier run (e.g. the previous commit, same machine) beside them in
+   ``--md``.
 
     .venv/bin/python scripts/bench_registration.py --sweep --odometry [--checkpoint P] [--max-pairs 40]
+    .venv/bin/python scripts/bench_registration.py --stages --stages-json results/stages.json \
+        [--before results/stages_before.json] --md docs/PERFORMANCE.md
 """
 
 from __future__ import annotations
@@ -115,12 +122,144 @@ def odometry_timing(sequence: Path, checkpoint: str, frames: int) -> list:
     return rows
 
 
+PAIR_STAGES = ("prepare", "pyramid", "encoder", "network", "normals", "matching", "global", "local", "refine",
+               "acceptance")
+
+
+def _stats(values: list[float]) -> dict:
+    v = np.asarray(values, dtype=float)
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+
+
+def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_frames: int) -> dict:
+    """Stage breakdown of no-init pairs (HD2Reg beside FPFH), every_frame odometry, the shell command."""
+    import resource
+    import subprocess
+    import sys
+
+    from hd2reg_ros.config import Config
+    from hd2reg_ros.data.kitti import KittiSequence
+    from hd2reg_ros.eval.pair_protocol import kitti_protocol_pairs
+    from hd2reg_ros.eval.registration_metrics import kitti_registration_summary, pair_errors
+    from hd2reg_ros.geometry.se3 import invert
+    from hd2reg_ros.odometry import make_odometry
+    from hd2reg_ros.registration.fpfh import FpfhRegistrar
+    from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
+
+    config = Config().with_overrides({"hd2reg.checkpoint": checkpoint} if checkpoint else {})
+    methods = {"HD2Reg + GICP": HD2RegRegistrar(config), "FPFH + RANSAC + ICP": FpfhRegistrar(config)}
+    cases = []
+    for seq_dir in sequences:
+        seq = KittiSequence(seq_dir)
+        clouds, pairs = kitti_protocol_pairs(seq, max_pairs)
+        cases += [(clouds[j], clouds[i], invert(seq.poses_lidar[i]) @ seq.poses_lidar[j]) for i, j in pairs]
+    for reg in methods.values():  # lazy initialisation (torch, Open3D) is start-up, not a pair's time
+        reg.register(cases[0][0], cases[0][1])
+    runs = {name: {"wall": [], "stages": {}, "rre": [], "rte": []} for name in methods}
+    for src, tgt, T_gt in cases:
+        for name, reg in methods.items():  # alternating: the machine's noise falls on both
+            t0 = time.perf_counter()
+            r = reg.register(src, tgt)
+            runs[name]["wall"].append((time.perf_counter() - t0) * 1e3)
+            for k, v in r.timings_ms.items():
+                runs[name]["stages"].setdefault(k, []).append(v)
+            rre, rte = pair_errors(r.T_target_source, T_gt)
+            runs[name]["rre"].append(rre if r.success else np.inf)
+            runs[name]["rte"].append(rte if r.success else np.inf)
+    out = {"pairs": len(cases), "points_per_cloud": float(np.mean([len(c[0]) for c in cases])), "methods": {}}
+    for name, run in runs.items():
+        summary = kitti_registration_summary(np.array(run["rre"]), np.array(run["rte"]))
+        out["methods"][name] = {"wall_ms": _stats(run["wall"]), "rr": summary["rr"],
+                                "rre_deg_mean": summary["rre_deg_mean"], "rte_m_mean": summary["rte_m_mean"],
+                                "stages_ms_mean": {k: float(np.mean(v)) for k, v in run["stages"].items()}}
+        print(json.dumps({name: out["methods"][name]}), flush=True)
+    # every_frame odometry on the first held-out sequence
+    seq = KittiSequence(sequences[0])
+    odom = make_odometry(methods["HD2Reg + GICP"], config.with_overrides({"odometry.strategy": "every_frame"}))
+    ms = []
+    for i in range(min(odometry_frames, len(seq))):
+        step = odom.add(int(seq.times_ns[i]), seq.scan(i)[0])
+        if i:
+            ms.append(step.processing_ms)
+    odom.close()
+    out["every_frame_ms"] = _stats(ms)
+    out["every_frame_frames"] = len(ms)
+    print(json.dumps({"every_frame_ms": out["every_frame_ms"]}), flush=True)
+    # The shell command on one pair (its own process: start-up, model loading, registration, output).
+    i, j = kitti_pair_indices_first(seq)
+    exe = str(Path(sys.executable).parent / "hd2reg")
+    walls, rss = [], []
+    for _ in range(3):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+        t0 = time.perf_counter()
+        subprocess.run([exe, "register", str(seq.scan_paths[j]), str(seq.scan_paths[i])], check=True,
+                       stdout=subprocess.DEVNULL)
+        walls.append(time.perf_counter() - t0)
+        rss.append(max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024.0)
+    out["cli_register_s"] = _stats(walls)
+    out["cli_peak_rss_mb"] = float(max(rss))
+    print(json.dumps({"cli_register_s": out["cli_register_s"], "cli_peak_rss_mb": out["cli_peak_rss_mb"]}))
+    return out
+
+
+def kitti_pair_indices_first(seq) -> tuple[int, int]:
+    """The first KITTI-protocol pair (target i, source j) of a sequence."""
+    from hd2reg_ros.eval.pair_protocol import kitti_pair_indices
+    from hd2reg_ros.geometry.se3 import invert
+
+    cam = seq.Tr @ seq.poses_lidar @ invert(seq.Tr)
+    return kitti_pair_indices(cam[:, :3, 3])[0]
+
+
+def stages_markdown(now: dict, before: dict | None) -> list[str]:
+    """The stage table (mean ms per pair), with an earlier run beside it when given."""
+    runs = [("before", before), ("now", now)] if before else [("now", now)]
+    name = "HD2Reg + GICP"
+    lines = [f"## No-init pairs: where the time goes ({now['pairs']} KITTI-protocol pairs of the held-out "
+             f"sequences, ~{now['points_per_cloud'] / 1000:.0f}k points per cleaned cloud)", "",
+             "Mean ms per pair; a pair prepares both of its clouds (prepare = voxelise, pyramid, encoder are per "
+             "cloud, summed). HD2Reg and FPFH alternate pair by pair in the same run.", "",
+             "| stage | " + " | ".join(label for label, _ in runs) + " |", "|---|" + "---|" * len(runs)]
+    for stage in PAIR_STAGES:
+        cells = []
+        for _, run in runs:
+            v = run["methods"][name]["stages_ms_mean"].get(stage)
+            cells.append(f"{v:.0f}" if v is not None else "-")
+        lines.append(f"| {stage} | " + " | ".join(cells) + " |")
+    for metric, key, fmt in (("**wall per pair, mean**", "mean", "{:.0f}"), ("wall per pair, p95", "p95", "{:.0f}")):
+        lines.append(f"| {metric} | " + " | ".join(fmt.format(run["methods"][name]["wall_ms"][key])
+                                                     for _, run in runs) + " |")
+    fp = "FPFH + RANSAC + ICP"
+    lines.append("| FPFH + RANSAC + ICP wall, mean (same run) | " +
+                 " | ".join(f"{run['methods'][fp]['wall_ms']['mean']:.0f}" for _, run in runs) + " |")
+    lines.append("| HD2Reg / FPFH time | " + " | ".join(
+        f"{run['methods'][name]['wall_ms']['mean'] / run['methods'][fp]['wall_ms']['mean']:.2f}" for _, run in runs)
+        + " |")
+    lines.append("| RR HD2Reg / FPFH | " + " | ".join(
+        f"{run['methods'][name]['rr']:.3f} / {run['methods'][fp]['rr']:.3f}" for _, run in runs) + " |")
+    lines.append("| RRE deg / RTE m, HD2Reg mean | " + " | ".join(
+        f"{run['methods'][name]['rre_deg_mean']:.3f} / {run['methods'][name]['rte_m_mean']:.3f}" for _, run in runs)
+        + " |")
+    lines.append("| every_frame odometry ms/frame, mean | " + " | ".join(
+        f"{run['every_frame_ms']['mean']:.0f}" for _, run in runs) + " |")
+    lines.append("| `hd2reg register SRC TGT` wall s, median of 3 | " + " | ".join(
+        f"{run['cli_register_s']['median']:.2f}" for _, run in runs) + " |")
+    lines.append("| `hd2reg register` peak RSS MB | " + " | ".join(
+        f"{run['cli_peak_rss_mb']:.0f}" for _, run in runs) + " |")
+    lines += ["", "RR: RRE < 5 deg and RTE < 2 m. Stage keys are `RegistrationResult.timings_ms`: matching (keypoint "
+              "sampling and F^H nearest neighbours) is part of global (matching + coarse RANSAC); '-' where that "
+              "run did not time the stage.", ""]
+    return lines
+
+
 def markdown(out: dict, command: str) -> str:
     """The rows as the tables of docs/REGISTRATION_SETTINGS.md."""
     from hd2reg_ros.eval.benchmark import machine
 
-    lines = ["# HD2Reg registration settings, measured", "",
+    lines = ["# HD2Reg registration " + ("performance" if out.get("stages") else "settings") + ", measured", "",
              f"Generated by `{command}` on {machine()}.", ""]
+    if out.get("stages"):
+        lines += stages_markdown(out["stages"], out.get("stages_before"))
     if out.get("sweep"):
         r0 = out["sweep"][0]
         lines += [f"## Keypoints x coarse RANSAC ({r0['pairs']} KITTI-protocol pairs of the held-out sequences x "
@@ -161,6 +300,9 @@ def main() -> None:
                    help="configuration overrides of the sweep, e.g. hd2reg.ransac_confidence=0.999999")
     p.add_argument("--odometry", action="store_true")
     p.add_argument("--odometry-frames", type=int, default=20)
+    p.add_argument("--stages", action="store_true")
+    p.add_argument("--stages-json", default="", help="write the --stages numbers here")
+    p.add_argument("--before", default="", help="an earlier --stages-json to show beside this run")
     p.add_argument("--out", default="", help="write all rows as JSON here")
     p.add_argument("--md", default="", help="write the tables as markdown here, e.g. docs/REGISTRATION_SETTINGS.md")
     args = p.parse_args()
@@ -174,6 +316,13 @@ def main() -> None:
                              dict(kv.split("=", 1) for kv in args.set))
     if args.odometry:
         out["odometry"] = odometry_timing(sequences[0], args.checkpoint, args.odometry_frames)
+    if args.stages:
+        out["stages"] = stages(sequences, args.checkpoint, args.max_pairs, args.odometry_frames)
+        if args.stages_json:
+            Path(args.stages_json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.stages_json).write_text(json.dumps(out["stages"], indent=1))
+        if args.before:
+            out["stages_before"] = json.loads(Path(args.before).read_text())
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1))
     if args.md:

@@ -135,7 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--node-exe", default=str(Path(sys.executable).parent / "register_node"),
                     help="the node's executable (e.g. another build, to compare)")
     ap.add_argument("--sample-sec", type=float, default=5.0, help="RSS sampling period")
-    ap.add_argument("--warmup-clouds", type=int, default=25, help="RSS reference: the first sample after this")
+    ap.add_argument("--warmup-clouds", type=int, default=300,
+                    help="RSS reference: the first sample after this (the local map fills over the first passes)")
+    ap.add_argument("--dds-profile", default=str(REPO / "config" / "fastdds_large_clouds.xml"),
+                    help="Fast DDS profile for both ends ('' = the defaults)")
     ap.add_argument("--frame-timeout", type=float, default=60.0, help="seconds to wait for one answer")
     ap.add_argument("--summarise", default=None, metavar="SOAK_JSON", help="only re-summarise a finished run")
     args = ap.parse_args(argv)
@@ -161,7 +164,12 @@ def main(argv: list[str] | None = None) -> int:
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(random.randint(1, 200)), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                ROS_LOG_DIR=str((out / "ros_log").resolve()))
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR")})
+    if args.dds_profile:
+        # Reliable 2 MB clouds over Fast DDS's default transports stall on fragment retransmissions (heartbeat
+        # period): the node then answers ~1 cloud/s with 3 s latency peaks, a DDS figure, not the node's.
+        env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(Path(args.dds_profile).resolve()))
+    keys = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOG_DIR", "FASTRTPS_DEFAULT_PROFILES_FILE")
+    os.environ.update({k: env[k] for k in keys if k in env})
     topic = "soak_points"
     cmd = [args.node_exe, "--ros-args"]
     if args.params_file:

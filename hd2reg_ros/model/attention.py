@@ -16,6 +16,8 @@ import math
 import torch
 from torch import nn
 
+from .blocks import normalise_columns
+
 
 def knn_indices(coords: torch.Tensor, k: int) -> torch.Tensor:
     """(N, 3) -> (N, k) indices of the k nearest other points (self excluded); fewer points than k+1 wraps with
@@ -33,13 +35,23 @@ def knn_indices(coords: torch.Tensor, k: int) -> torch.Tensor:
     return idx
 
 
-def _edge_features(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """x (1, C, N), idx (N, k) -> (1, 2C, N, k) edge features [x_i, x_j - x_i]."""
+def edge_conv(block: nn.Sequential, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """One EdgeConv step of ``block`` (1x1 conv without bias, InstanceNorm2d, LeakyReLU), max over the k edges:
+    x (1, C, N), idx (N, k) -> (1, Cout, N).
+
+    The conv of the edge features [x_i, x_j - x_i] is W [x_i; x_j - x_i] = (W_c - W_e) x_i + W_e x_j, so the
+    matrix products run on the N points instead of the N k edges (k times fewer multiply-adds), and the norm and
+    the max work on the (N, k, Cout) edges in place of a permuted (1, Cout, N, k) copy. Same result as the
+    reference's modules up to float round-off (test/model/test_attention.py)."""
+    conv, norm, act = block
+    c = x.shape[1]
+    w = conv.weight[:, :, 0, 0]  # (Cout, 2C)
+    w_c, w_e = w[:, :c], w[:, c:]
     feats = x[0].t()  # (N, C)
-    neighbours = feats[idx]  # (N, k, C)
-    centre = feats.unsqueeze(1).expand_as(neighbours)
-    edge = torch.cat([centre, neighbours - centre], dim=2)  # (N, k, 2C)
-    return edge.permute(2, 0, 1).unsqueeze(0)
+    edges = (feats @ (w_c - w_e).t()).unsqueeze(1) + (feats @ w_e.t())[idx]  # (N, k, Cout)
+    # InstanceNorm2d over the N x k edges of each channel (no affine, no running stats in these blocks).
+    edges = normalise_columns(edges.view(-1, edges.shape[2]), norm.eps).view(edges.shape)
+    return act(edges).amax(dim=1).t().unsqueeze(0)  # amax: no arg-max indices (max(dim) is ~15x slower)
 
 
 def _in2d(c: int) -> nn.Module:
@@ -56,10 +68,11 @@ class SelfEdgeConv(nn.Module):
         self.conv2 = nn.Sequential(nn.Conv2d(2 * dim, 2 * dim, 1, bias=False), _in2d(2 * dim), nn.LeakyReLU(0.2))
         self.conv3 = nn.Sequential(nn.Conv2d(4 * dim, dim, 1, bias=False), _in2d(dim), nn.LeakyReLU(0.2))
 
-    def forward(self, coords: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
-        idx = knn_indices(coords, self.k)
-        x1 = self.conv1(_edge_features(x0, idx)).max(dim=-1).values
-        x2 = self.conv2(_edge_features(x1, idx)).max(dim=-1).values
+    def forward(self, coords: torch.Tensor, x0: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """idx: the (N, k) graph of ``coords`` when the caller has it (every self layer of a cloud shares it)."""
+        idx = knn_indices(coords, self.k) if idx is None else idx
+        x1 = edge_conv(self.conv1, x0, idx)
+        x2 = edge_conv(self.conv2, x1, idx)
         x3 = torch.cat([x0, x1, x2], dim=1).unsqueeze(-1)
         return self.conv3(x3).squeeze(-1)
 
@@ -119,12 +132,16 @@ class OverlapAttention(nn.Module):
                 feats_tgt: torch.Tensor) -> torch.Tensor:
         d0 = self.bottle(feats_src.t().unsqueeze(0))
         d1 = self.bottle(feats_tgt.t().unsqueeze(0))
+        graphs = {}  # the kNN graph of each cloud's coordinates, shared by the self layers (same k)
         for name, layer in zip(self.layer_names, self.layers):
             if name == "cross":
                 d0 = d0 + layer(d0, d1)
                 d1 = d1 + layer(d1, d0)  # sequential, as in the reference: attends to the updated d0
             else:
-                d0, d1 = layer(coords_src, d0), layer(coords_tgt, d1)
+                if layer.k not in graphs:
+                    graphs[layer.k] = (knn_indices(coords_src, layer.k), knn_indices(coords_tgt, layer.k))
+                g0, g1 = graphs[layer.k]
+                d0, d1 = layer(coords_src, d0, g0), layer(coords_tgt, d1, g1)
         feats = self.proj_gnn(torch.cat([d0, d1], dim=2))  # (1, dim, Ns+Nt)
         logits = self.proj_score(feats)[0].t()  # (Ns+Nt, 1)
         feats = feats[0].t()  # (Ns+Nt, dim)

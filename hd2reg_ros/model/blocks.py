@@ -37,9 +37,19 @@ def max_pool(x: Tensor, inds: Tensor) -> Tensor:
 
     Returns:
         (Nq, C). Since the shadow row is 0, a query with any shadow neighbour gets max(real..., 0).
+
+    Without autograd the maximum is taken column by column of ``inds`` into one (Nq, C) buffer, never
+    materialising the (Nq, H, C) gather (~10x faster on CPU, ``scripts/bench_registration.py --stages``); with it,
+    ``amax`` of the gather (``max(dim).values`` also computes the arg-max indices: ~6x slower).
     """
-    gathered = _pad_zero_row(x).index_select(0, inds.reshape(-1)).view(*inds.shape, x.shape[1])
-    return gathered.max(dim=1).values
+    padded = _pad_zero_row(x)
+    if torch.is_grad_enabled() and x.requires_grad:
+        return padded.index_select(0, inds.reshape(-1)).view(*inds.shape, x.shape[1]).amax(dim=1)
+    columns = inds.t().contiguous()
+    out = padded.index_select(0, columns[0])
+    for column in columns[1:]:
+        torch.maximum(out, padded.index_select(0, column), out=out)
+    return out
 
 
 def nearest_upsample(x: Tensor, upsample_inds: Tensor) -> Tensor:
@@ -53,6 +63,14 @@ def nearest_upsample(x: Tensor, upsample_inds: Tensor) -> Tensor:
         (N_fine, C).
     """
     return _pad_zero_row(x).index_select(0, upsample_inds[:, 0])
+
+
+def normalise_columns(x: Tensor, eps: float) -> Tensor:
+    """(x - mean) / sqrt(var + eps) per column of (M, C) x, biased variance, in two passes: mean, then the
+    centred squares. ``torch.var_mean`` over the outer dimension of an (M, C) tensor is ~5x slower on CPU (it
+    reduces across rows with strided reads; 11.5 vs 1.9 ms on 6510 x 512); this is the same arithmetic."""
+    centred = x - x.mean(dim=0, keepdim=True)
+    return centred * torch.rsqrt(centred.square().mean(dim=0, keepdim=True) + eps)
 
 
 class StackedInstanceNorm(nn.Module):
@@ -75,8 +93,7 @@ class StackedInstanceNorm(nn.Module):
     def _normalise(self, x: Tensor) -> Tensor:
         if x.shape[0] == 0:
             return x
-        var, mean = torch.var_mean(x, dim=0, correction=0, keepdim=True)
-        return (x - mean) * torch.rsqrt(var + self.eps)
+        return normalise_columns(x, self.eps)
 
     def forward(self, x: Tensor, lengths: Sequence[int] | None = None) -> Tensor:
         """x: (N, C) -> (N, C); ``lengths`` (the clouds' point counts) is ignored."""

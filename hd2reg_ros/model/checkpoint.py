@@ -94,9 +94,12 @@ def model_from_checkpoint(data: dict, device: str | torch.device = "cpu"):
     from .hd2reg import HD2RegNet
 
     config = ModelConfig.model_validate(data["model_config"])
-    model = HD2RegNet(config)
+    # Every parameter and buffer (kernel points included) comes from the state dict: built on the meta device
+    # (no initialisation) and without optimising kernel dispositions, then assigned (~0.3 s of start-up).
+    with torch.device("meta"):
+        model = HD2RegNet(config, kernel_points=False)
     try:
-        model.load_state_dict(data["state_dict"], strict=True)
+        model.load_state_dict(data["state_dict"], strict=True, assign=True)
     except RuntimeError as e:
         raise CheckpointError(f"checkpoint weights do not fit its own model configuration: {e}") from e
     return model.to(device).eval(), config

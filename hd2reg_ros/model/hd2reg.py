@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -40,7 +41,9 @@ SKIP_BLOCKS = (1, 4, 7)
 class HD2RegNet(nn.Module):
     """forward(pyramid, features (N0, 1)) -> dict of F^L, F^H, S^L, S^H, O on layer 0 (see module docstring)."""
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig, kernel_points: bool = True):
+        """kernel_points=False leaves the kernel-point buffers zero: for a model whose state dict (which holds
+        them) is loaded next, the dispositions' optimisation (~0.2 s with its scipy import) is skipped."""
         super().__init__()
         if config.num_layers != 4:
             raise ValueError("the HD2Reg block list is defined for 4 pyramid layers")
@@ -51,7 +54,8 @@ class HD2RegNet(nn.Module):
             # One kernel disposition per layer (the reference draws one per block): blocks of a layer then share
             # their influence tensors through the pyramid's cache, which halves the cost of the finest layer.
             kp = scaled_kernel_points(layer_radius(layer, config.first_voxel, config.conv_radius),
-                                      seed=config.kernel_seed + layer, num_points=config.num_kernel_points)
+                                      seed=config.kernel_seed + layer, num_points=config.num_kernel_points) \
+                if kernel_points else np.zeros((config.num_kernel_points, 3))
             sigma = config.kp_extent * layer_voxel(layer, config.first_voxel)
             if kind == "simple":
                 blocks.append(SimpleBlock(cin, cout, kp, sigma, config.norm))

@@ -13,7 +13,6 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from scipy.optimize import minimize
 
 # Weight of the attraction potential 0.5 * k * |x|^2 (KPConv's "circle_grads = 10 * x").
 _ATTRACTION = 10.0
@@ -44,6 +43,8 @@ def _random_in_ball(rng: np.random.Generator, n: int, dimension: int, radius: fl
 @lru_cache(maxsize=16)
 def _kernel_points_cached(num_points: int, dimension: int, fixed: str, seed: int, ratio: float,
                           num_starts: int) -> np.ndarray:
+    from scipy.optimize import minimize  # deferred: ~0.13 s of start-up for a model loaded from a checkpoint
+
     rng = np.random.default_rng(seed)
     n_fixed = 1 if fixed == "center" else 0
     fixed_pts = np.zeros((n_fixed, dimension))

@@ -21,7 +21,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from hd2reg_ros.geometry.neighbors import radius_neighbors
+from hd2reg_ros.geometry.neighbors import RadiusIndex, radius_neighbors
 from hd2reg_ros.geometry.subsample import grid_subsample
 
 # ceil(4/3 * pi * (deform_radius + 1)^3) with deform_radius = 5.0 (3DMatch and KITTI configs): the reference's
@@ -129,7 +129,7 @@ def build_cloud_pyramid(points: np.ndarray | Tensor, num_layers: int, first_voxe
         first_voxel: dl_0 in metres (3DMatch 0.025, KITTI 0.30).
         conv_radius: r_l / dl_l (3DMatch 2.5, KITTI 4.25).
         neighbor_limits: at least L column counts; limit[l] caps conv, pool and upsample neighbours of layer l.
-        workers: threads for the KD-tree queries (-1: all cores).
+        workers: threads of the neighbour searches (-1: all cores; see geometry.neighbors).
 
     Returns:
         The :class:`Pyramid` (CPU tensors; use ``.to(device)``).
@@ -142,15 +142,17 @@ def build_cloud_pyramid(points: np.ndarray | Tensor, num_layers: int, first_voxe
     layer_points = [cloud]
     for layer in range(1, num_layers):
         layer_points.append(grid_subsample(layer_points[-1], layer_voxel(layer, first_voxel)))
+    # One index per layer at r_l serves its conv neighbours, its pooling (queries: layer l+1) and the upsampling
+    # of layer l-1 (radius 2 r_{l-1} = r_l).
+    indexes = [RadiusIndex(layer_points[layer], layer_radius(layer, first_voxel, conv_radius), workers)
+               for layer in range(num_layers)]
     neighbors, pools, upsamples = [], [], []
     for layer in range(num_layers):
         pts, limit = layer_points[layer], int(neighbor_limits[layer])
-        radius = layer_radius(layer, first_voxel, conv_radius)
-        neighbors.append(torch.from_numpy(radius_neighbors(pts, pts, radius, limit, workers)))
+        neighbors.append(torch.from_numpy(indexes[layer].query(pts, limit)))
         if layer + 1 < num_layers:
-            nxt = layer_points[layer + 1]
-            pools.append(torch.from_numpy(radius_neighbors(nxt, pts, radius, limit, workers)))
-            upsamples.append(torch.from_numpy(radius_neighbors(pts, nxt, 2.0 * radius, 1, workers)))
+            pools.append(torch.from_numpy(indexes[layer].query(layer_points[layer + 1], limit)))
+            upsamples.append(torch.from_numpy(indexes[layer + 1].query(pts, 1)))
         else:
             pools.append(_empty_index())
             upsamples.append(_empty_index())

@@ -34,14 +34,28 @@ def sample_by_score(score: np.ndarray, count: int, rng: np.random.Generator) -> 
     return np.sort(rng.choice(n, count, replace=False, p=p / p.sum()))
 
 
+def nearest_descriptor(queries: np.ndarray, refs: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """(Q,) index of each query's nearest reference descriptor (L2), by matrix products in row chunks.
+
+    argmin_j |q - r_j|^2 = argmin_j (|r_j|^2 - 2 q.r_j): one BLAS product per chunk, in float32 (a ranking of
+    unit descriptors; 4x faster than float64). A kd-tree in descriptor dimensions (32+) visits most of its leaves:
+    on 2000 x 2000 keypoints this is ~13x faster (85 -> 6.6 ms, ``scripts/bench_registration.py --stages``)."""
+    queries, refs = np.asarray(queries, dtype=np.float32), np.asarray(refs, dtype=np.float32)
+    r2 = np.einsum("ij,ij->i", refs, refs)
+    out = np.empty(len(queries), dtype=np.int64)
+    for a in range(0, len(queries), chunk):
+        out[a:a + chunk] = np.argmin(r2[None, :] - 2.0 * (queries[a:a + chunk] @ refs.T), axis=1)
+    return out
+
+
 def descriptor_matches(f_src: np.ndarray, f_tgt: np.ndarray, mutual: bool = False) -> np.ndarray:
     """(K, 2) index pairs: each source descriptor's nearest target descriptor (L2), optionally mutual only."""
     if len(f_src) == 0 or len(f_tgt) == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    _, nn_t = cKDTree(f_tgt).query(f_src, k=1)
+    nn_t = nearest_descriptor(f_src, f_tgt)
     pairs = np.column_stack([np.arange(len(f_src)), nn_t]).astype(np.int64)
     if mutual:
-        _, nn_s = cKDTree(f_src).query(f_tgt, k=1)
+        nn_s = nearest_descriptor(f_tgt, f_src)
         pairs = pairs[nn_s[pairs[:, 1]] == pairs[:, 0]]
     return pairs
 

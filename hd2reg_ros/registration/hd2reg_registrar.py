@@ -180,9 +180,11 @@ class HD2RegRegistrar:
         fs, ft, t_net = self.features(source, target)
         timings.update({k: timings.get(k, 0.0) + v for k, v in t_net.items()})
         # Normals are cached on the frame: in odometry this source is the next pair's target.
+        t0 = time.perf_counter()
         for frame in (source, target):
             if frame.normals is None:
                 frame.normals = _normals(frame.points, radius=3.0 * self.model_config.first_voxel)
+        timings["normals"] = (time.perf_counter() - t0) * 1e3
         result = self.register_features(source.points, target.points, fs, ft, target_normals=target.normals,
                                         initial_guess=initial_guess, source_normals=source.normals)
         result.timings_ms = {**timings, **result.timings_ms}
@@ -212,10 +214,11 @@ class HD2RegRegistrar:
         ks = sample_by_score(fs["overlap"] * sal_s, c.keypoints, rng)
         kt = sample_by_score(ft["overlap"] * sal_t, c.keypoints, rng)
         pairs = descriptor_matches(fs["f_high"][ks], ft["f_high"][kt], mutual=c.mutual)
+        timings["matching"] = (time.perf_counter() - t0) * 1e3
         coarse = global_ransac(c.ransac, src[ks], tgt[kt], pairs, c.ransac_distance, ransac_n=3,
                                            max_iterations=c.ransac_max_iterations, confidence=c.ransac_confidence,
                                            seed=self.config.registration.seed)
-        timings["global"] = (time.perf_counter() - t0) * 1e3
+        timings["global"] = (time.perf_counter() - t0) * 1e3  # matching + RANSAC
         counts.update(keypoints_source=len(ks), keypoints_target=len(kt), coarse_matches=len(pairs),
                       coarse_inliers=len(coarse.inliers))
         evidence = Evidence(backend=self.name, source_points=len(src), coarse_inliers=len(coarse.inliers),

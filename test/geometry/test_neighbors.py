@@ -16,11 +16,12 @@ def brute_force(queries, supports, radius, limit):
     return out
 
 
-def test_matches_brute_force(rng):
+@pytest.mark.parametrize("workers", [1, -1])  # scipy with one worker; Open3D's search on every core
+def test_matches_brute_force(rng, workers):
     q = rng.uniform(0.0, 5.0, size=(200, 3))
     s = rng.uniform(0.0, 5.0, size=(300, 3))
     for radius, limit in ((0.8, 10), (1.5, 40), (0.3, 1)):
-        got = radius_neighbors(q, s, radius, limit, workers=1)
+        got = radius_neighbors(q, s, radius, limit, workers=workers)
         assert got.shape == (200, limit) and got.dtype == np.int64
         np.testing.assert_array_equal(got, brute_force(q, s, radius, limit))
 

@@ -145,3 +145,17 @@ def test_blocks_follow_the_device(pyramid):
     got = block.to("cuda")(x.cuda(), pyramid.to("cuda"), 0)
     assert got.device.type == "cuda"
     torch.testing.assert_close(got.cpu(), expected, rtol=1e-4, atol=1e-4)
+
+
+def test_max_pool_paths_agree(rng):
+    """The column-by-column maximum (inference) and the gathered amax (autograd) give the reference's max."""
+    x = torch.from_numpy(rng.normal(size=(40, 6)).astype(np.float32))
+    inds = torch.from_numpy(rng.integers(0, 41, size=(15, 7)))  # 40 = shadow (a zero row)
+    reference = torch.cat([x, torch.zeros(1, 6)])[inds].max(dim=1).values
+    with torch.no_grad():
+        torch.testing.assert_close(max_pool(x, inds), reference)
+    leaf = x.clone().requires_grad_(True)
+    out = max_pool(leaf, inds)
+    torch.testing.assert_close(out.detach(), reference)
+    out.sum().backward()
+    assert leaf.grad is not None and leaf.grad.abs().sum() > 0

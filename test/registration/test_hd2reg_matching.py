@@ -215,18 +215,18 @@ def test_registration_threads_reach_the_neighbour_searches_gicp_and_torch(pair, 
 
     src, tgt, _ = pair
     seen = {"workers": set(), "gicp": set()}
-    radius_neighbors = pyramid_module.radius_neighbors
+    radius_index = pyramid_module.RadiusIndex
     align = small_gicp.align
 
-    def spy_neighbors(*args):
-        seen["workers"].add(args[4])
-        return radius_neighbors(*args)
+    def spy_index(*args):
+        seen["workers"].add(args[2])
+        return radius_index(*args)
 
     def spy_align(*args, **kwargs):
         seen["gicp"].add(kwargs["num_threads"])
         return align(*args, **kwargs)
 
-    monkeypatch.setattr(pyramid_module, "radius_neighbors", spy_neighbors)
+    monkeypatch.setattr(pyramid_module, "RadiusIndex", spy_index)
     monkeypatch.setattr(small_gicp, "align", spy_align)
     threads_before = torch.get_num_threads()
     try:

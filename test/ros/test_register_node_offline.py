@@ -77,8 +77,9 @@ def test_offline_is_lossless_over_dds_30_clouds_at_10_hz(ros_env):
     assert publish_s < 3.5  # the 10 Hz publisher was never held back
     assert c["received"] == str(n) and c["dropped"] == "0", c
     assert "reliable, keep-all, unbounded work queue (offline" in out
-    # A backlog formed (FPFH is slower than 10 Hz) and was worked off; latency is receive -> publish.
-    assert int(c["queue_peak"]) > 1 and c["queue_depth"] == "0", c
+    # Whatever backlog formed (FPFH is about as fast as 10 Hz here, so it depends on the machine) was worked off;
+    # latency is receive -> publish. A backlog forced by a slow odometry is the next test's.
+    assert int(c["queue_peak"]) >= 1 and c["queue_depth"] == "0", c
     assert float(c["latency_ms_max"]) >= float(c["latency_ms_mean"]) > 0, c
     assert c["stamp_latency_ms_mean"] == "n/a"  # 2023 stamps on a 2026 wall clock: not on the node's clock
     np.testing.assert_allclose(odoms[-1].pose.pose.position.x, 0.5 * (n - 1), atol=0.3)
