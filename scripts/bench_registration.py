@@ -166,7 +166,8 @@ def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_fram
             rre, rte = pair_errors(r.T_target_source, T_gt)
             runs[name]["rre"].append(rre if r.success else np.inf)
             runs[name]["rte"].append(rte if r.success else np.inf)
-    out = {"pairs": len(cases), "points_per_cloud": float(np.mean([len(c[0]) for c in cases])), "methods": {}}
+    out = {"revision": revision(), "pairs": len(cases), "points_per_cloud": float(np.mean([len(c[0]) for c in cases])),
+           "methods": {}}
     for name, run in runs.items():
         summary = kitti_registration_summary(np.array(run["rre"]), np.array(run["rte"]))
         out["methods"][name] = {"wall_ms": _stats(run["wall"]), "rr": summary["rr"],
@@ -202,6 +203,18 @@ def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_fram
     return out
 
 
+def revision() -> str:
+    """The code measured: this checkout's commit, '+changes' when the package or config differ from it."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True).stdout.strip()
+
+    rev = git("rev-parse", "--short", "HEAD") or "unknown"
+    return rev + ("+changes" if git("status", "--porcelain", "--untracked-files=no", "--", "hd2reg_ros", "config")
+                  else "")
+
+
 def kitti_pair_indices_first(seq) -> tuple[int, int]:
     """The first KITTI-protocol pair (target i, source j) of a sequence."""
     from hd2reg_ros.eval.pair_protocol import kitti_pair_indices
@@ -213,7 +226,8 @@ def kitti_pair_indices_first(seq) -> tuple[int, int]:
 
 def stages_markdown(now: dict, before: dict | None) -> list[str]:
     """The stage table (mean ms per pair), with an earlier run beside it when given."""
-    runs = [("before", before), ("now", now)] if before else [("now", now)]
+    runs = [(f"before ({before.get('revision', '?')})", before), (f"now ({now.get('revision', '?')})", now)] \
+        if before else [(f"now ({now.get('revision', '?')})", now)]
     name = "HD2Reg + GICP"
     lines = [f"## No-init pairs: where the time goes ({now['pairs']} KITTI-protocol pairs of the held-out "
              f"sequences, ~{now['points_per_cloud'] / 1000:.0f}k points per cleaned cloud)", "",

@@ -32,9 +32,9 @@ Keyframes (every ``keyframe_distance_m`` of travel, ``keyframe_rotation_deg`` of
 on it (the more accurate motion: keyframes chain on the registrar), moving the current pose and the map by the
 same rigid correction; a disagreement beyond three results' noise (3x ``base_translation_m`` /
 ``base_rotation_deg``) is counted and told in the next step's reason; a failed check is counted and changes
-nothing. ``keyframe_check: async`` runs the check on a worker thread beside the tracking (one at a time: a
-keyframe due while the last check runs is postponed until it lands; the registrar is locked, so a
-re-localisation waits for a running check), ``sync`` inline. ``counters`` has the totals.
+nothing. ``keyframe_check: async`` runs the check on a worker thread beside the tracking (one at a time: when
+the next keyframe is due first, the tracking waits for it; the registrar is locked, so a re-localisation waits
+too), ``sync`` inline. ``counters`` has the totals.
 """
 
 from __future__ import annotations
@@ -357,11 +357,8 @@ class TrackedOdometry(FrameTracker):
                 and rotation_angle_deg(d[:3, :3]) < c.keyframe_rotation_deg
                 and (stamp_ns - due.stamp_ns) * 1e-9 < c.keyframe_interval_sec):
             return
-        # The next keyframe is due while the last check still runs (a busy CPU): postponed to the first frame
-        # after it lands, so the tracking never waits for it (a live node waiting ~1 s drops frames, and the frame
-        # after the wait, beyond track_gap_check_sec, needs a check of its own).
-        if self._pending is not None and not self._pending[0].done():
-            return
+        # The next keyframe is due while the last check still runs (a busy CPU): wait for it, so that a check
+        # lands at every keyframe and the global path's keyframe stays within ~2 keyframe distances.
         self._collect(block=True)
         old, T_world = self._kf, self._last[1]  # this frame's pose, moved if that check re-anchored
         new = _Keyframe(stamp_ns, T_world.copy(), xyz)
