@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -135,7 +136,6 @@ def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_fram
     """Stage breakdown of no-init pairs (HD2Reg beside FPFH), every_frame odometry, the shell command."""
     import resource
     import subprocess
-    import sys
 
     from hd2reg_ros.config import Config
     from hd2reg_ros.data.kitti import KittiSequence
@@ -232,7 +232,10 @@ def stages_markdown(now: dict, before: dict | None) -> list[str]:
     lines = [f"## No-init pairs: where the time goes ({now['pairs']} KITTI-protocol pairs of the held-out "
              f"sequences, ~{now['points_per_cloud'] / 1000:.0f}k points per cleaned cloud)", "",
              "Mean ms per pair; a pair prepares both of its clouds (prepare = voxelise, pyramid, encoder are per "
-             "cloud, summed). HD2Reg and FPFH alternate pair by pair in the same run.", "",
+             "cloud, summed). HD2Reg and FPFH alternate pair by pair in the same run."
+             + (" The `before` column is this script's `--stages-json` run just before, in a checkout of that "
+                "revision (`git worktree add /tmp/before REV`, this script copied in, `PYTHONPATH=/tmp/before`): "
+                "compare the columns through the FPFH row, timed in each run." if before else ""), "",
              "| stage | " + " | ".join(label for label, _ in runs) + " |", "|---|" + "---|" * len(runs)]
     for stage in PAIR_STAGES:
         cells = []
@@ -317,6 +320,7 @@ def main() -> None:
     p.add_argument("--stages", action="store_true")
     p.add_argument("--stages-json", default="", help="write the --stages numbers here")
     p.add_argument("--before", default="", help="an earlier --stages-json to show beside this run")
+    p.add_argument("--from-json", default="", help="render --md from this --stages-json instead of measuring")
     p.add_argument("--out", default="", help="write all rows as JSON here")
     p.add_argument("--md", default="", help="write the tables as markdown here, e.g. docs/REGISTRATION_SETTINGS.md")
     args = p.parse_args()
@@ -330,19 +334,22 @@ def main() -> None:
                              dict(kv.split("=", 1) for kv in args.set))
     if args.odometry:
         out["odometry"] = odometry_timing(sequences[0], args.checkpoint, args.odometry_frames)
-    if args.stages:
+    if args.from_json:
+        out["stages"] = json.loads(Path(args.from_json).read_text())
+    elif args.stages:
         out["stages"] = stages(sequences, args.checkpoint, args.max_pairs, args.odometry_frames)
-        if args.stages_json:
+        out["stages"]["command"] = "python scripts/bench_registration.py " + " ".join(sys.argv[1:])
+        if args.stages_json and not args.from_json:
             Path(args.stages_json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.stages_json).write_text(json.dumps(out["stages"], indent=1))
-        if args.before:
-            out["stages_before"] = json.loads(Path(args.before).read_text())
+    if out.get("stages") and args.before:
+        out["stages_before"] = json.loads(Path(args.before).read_text())
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1))
     if args.md:
-        import sys
-
-        Path(args.md).write_text(markdown(out, "python scripts/bench_registration.py " + " ".join(sys.argv[1:])))
+        command = out.get("stages", {}).get("command") or \
+            "python scripts/bench_registration.py " + " ".join(sys.argv[1:])
+        Path(args.md).write_text(markdown(out, command))
 
 
 if __name__ == "__main__":
