@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
 """Does the odometry's gate keep its promise on data it has not seen? The real pipeline (shipped HD2Reg model,
 default configuration) over the held-out synthetic sequences (hd2reg_ros.eval.benchmark.HELD_OUT: seeds 990
-urban, 991 suburban flat ground), fed four ways:
+urban, 991 suburban flat ground), fed five ways:
 
 - every frame (10 Hz), every 5th frame (0.5 s), every 10th frame (1 s: a node answering a 10 Hz sensor at ~1 Hz),
-- frames dropped at random (30 %) plus a 2 s hole in the middle.
+- frames dropped at random (30 %) plus a 2 s hole in the middle; bursts of 5 frames every 3 s (2.5 s gaps).
 
 Prints per sequence and feed: accepted bad steps (``ok`` steps whose measured motion, from the frame it was
 measured from, is > 0.5 m or > 2 deg off the ground truth), the worst ``ok`` step, status counts, drift

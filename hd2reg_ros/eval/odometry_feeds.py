@@ -1,7 +1,8 @@
 """How odometry is fed and judged step by step: the benchmark's feeds and its bad-step count.
 
-Feeds of a 10 Hz sequence: every frame, every 5th (0.5 s apart), every 10th (1 s: a node answering at ~1 Hz), and
-30 % of the frames dropped at random plus a 2 s hole in the middle. A *bad step* is an ``ok`` pose whose measured
+Feeds of a 10 Hz sequence: every frame, every 5th (0.5 s apart), every 10th (1 s: a node answering at ~1 Hz),
+30 % of the frames dropped at random plus a 2 s hole in the middle, and bursts of 5 frames every 3 s (a live node
+that stalls for 2.5 s at a time, e.g. behind a slow global stage: the gap tracking's worst case). A *bad step* is an ``ok`` pose whose measured
 motion, from the frame it was measured from (``OdometryStep.anchor_stamp_ns``; the previous output for a peer,
 which has no statuses), is more than 0.5 m or 2 deg off the ground truth.
 """
@@ -13,7 +14,7 @@ import numpy as np
 from ..geometry.se3 import invert, rre_deg, rte_m
 
 BAD_M, BAD_DEG = 0.5, 2.0
-FEEDS = ("every frame", "every 5th", "every 10th", "drops + 2 s hole")
+FEEDS = ("every frame", "every 5th", "every 10th", "drops + 2 s hole", "5 of every 30")
 
 
 def feed_indices(n: int, seed: int) -> dict[str, list[int]]:
@@ -22,7 +23,7 @@ def feed_indices(n: int, seed: int) -> dict[str, list[int]]:
     hole = set(range(n // 2 - 10, n // 2 + 10))  # 20 frames: 2 s at 10 Hz
     dropped = [i for i in range(n) if i == 0 or (i not in hole and rng.random() > 0.3)]
     return {"every frame": list(range(n)), "every 5th": list(range(0, n, 5)), "every 10th": list(range(0, n, 10)),
-            "drops + 2 s hole": dropped}
+            "drops + 2 s hole": dropped, "5 of every 30": [i for i in range(n) if i % 30 < 5]}
 
 
 def step_errors(stamps_ns: np.ndarray, poses: np.ndarray, gt: np.ndarray, frames: np.ndarray,

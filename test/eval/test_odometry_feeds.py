@@ -18,6 +18,7 @@ def test_feeds_select_frames_by_the_documented_rule():
     assert dropped[0] == 0 and not set(range(40, 60)) & set(dropped)  # the 2 s hole
     assert 0.5 < len(dropped) / 80 < 0.9  # ~30 % of the rest dropped
     assert dropped == feed_indices(100, seed=7)["drops + 2 s hole"]  # seeded
+    assert f["5 of every 30"][:7] == [0, 1, 2, 3, 4, 30, 31]  # 2.5 s gaps
 
 
 def test_bad_steps_count_ok_steps_from_their_anchor_only():
