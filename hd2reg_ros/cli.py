@@ -233,6 +233,8 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .data.synthetic.sensor import SENSORS  # numpy only (open3d is imported where a scan is cast)
+
     p = argparse.ArgumentParser(prog="hd2reg", description="HD2Reg LiDAR registration: data, odometry, evaluation")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -241,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, default=100)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--sequence", default="00")
-    s.add_argument("--sensor", choices=["hdl64", "vlp32", "vlp16"], default="hdl64")
+    s.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64")
     s.add_argument("--style", choices=["urban", "suburban", "road"], default="urban")
     s.add_argument("--flat-ground", action="store_true", help="perfectly flat ground (harder for local methods)")
     s.add_argument("--quiet", action="store_true")

@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", default="results/soak_data", help="cache of the synthetic sequence and bag")
     ap.add_argument("--bag", default=None, help="play this bag's clouds instead of a synthetic sequence")
     ap.add_argument("--frames", type=int, default=50, help="frames of the synthetic sequence (looped)")
-    ap.add_argument("--sensor", choices=["hdl64", "vlp32", "vlp16"], default="hdl64")
+    ap.add_argument("--sensor", default="hdl64", help="a preset of hd2reg_ros.data.synthetic.sensor")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--backend", choices=["hd2reg", "fpfh"], default="hd2reg")
     ap.add_argument("--params-file", default=str(REPO / "config" / "register_node.yaml"))
