@@ -10,8 +10,9 @@ a synthetic sequence (``hd2reg synth`` + ``hd2reg bag``, cached under --work) or
 (ping-pong, so the motion stays continuous) with header stamps re-written to keep increasing; each cloud is sent
 when the node has answered the previous one (or after --frame-timeout). Every --sample-sec the node's VmRSS
 (/proc/PID/status) is sampled. Prints the series and a summary: RSS after warm-up (--warmup-clouds answered) vs
-the end, as +-% (the target: within 10 %), both resting (window minimum) and in-frame peak (window maximum),
-since RSS swings within each frame; and the slope in MB per 100 clouds. Writes OUT/soak.json and
+the end, as +-% (the target: within 10 %), both resting (window minimum) and in-frame peak (window maximum) of
+equal windows, since RSS swings within each frame; the run's highest sample against the first window's peak
+(reported: a maximum over the whole run); and the slope in MB per 100 clouds. Writes OUT/soak.json and
 OUT/soak_rss.png. ``--summarise OUT/soak.json`` recomputes the summary and the plot of a finished run.
 """
 
@@ -92,7 +93,9 @@ def summarise(series: list[dict], warmup_clouds: int, window: int = 12) -> dict:
             "peak_after_warmup_mb": round(hi0, 1), "peak_end_mb": round(hi1, 1), "peak_change_pct": pct(hi0, hi1),
             "max_after_warmup_mb": round(peak, 1), "max_change_pct": pct(hi0, peak),
             "slope_mb_per_100_clouds": round(slope, 2),
-            "within_10pct": bool(abs(pct(lo0, lo1)) <= 10 and abs(pct(hi0, hi1)) <= 10 and pct(hi0, peak) <= 10)}
+            # Equal windows at both ends: the run's single highest sample is a maximum over every window against
+            # one over the first, which grows with the run's length even when nothing does (reported, not judged).
+            "within_10pct": bool(abs(pct(lo0, lo1)) <= 10 and abs(pct(hi0, hi1)) <= 10)}
 
 
 def plot(series: list[dict], summary: dict, path: Path, title: str) -> None:
