@@ -179,7 +179,7 @@ class HD2RegConfig(_Section):
     respread_saliency: bool = Field(False, description="re-spread S^H per cloud as the released code does")
     mutual: bool = Field(False, description="mutual nearest F^H matches only")
     ransac: Literal["open3d", "numpy"] = Field("numpy", description="coarse RANSAC: the vectorised numpy one "
-                                                                   "(same RR, ~35 % less time: scripts/"
+                                                                   "(same RR, ~25 % less time: scripts/"
                                                                    "bench_registration.py --sweep) or Open3D's; "
                                                                    "both refit on their inliers")
     ransac_distance: float = Field(0.6, gt=0.0, description="coarse RANSAC inlier distance [m]")

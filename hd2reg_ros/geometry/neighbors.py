@@ -63,8 +63,8 @@ class RadiusIndex:
             return np.full((len(queries), limit), n_supports, dtype=np.int64)
         tree = self._tree
         if tree is None and limit == 1:
-            # Open3D's hybrid search is ~2.5x slower than scipy's for a single nearest neighbour at a wide radius
-            # (the pyramid's upsampling: 13.8 vs 5.9 ms on 12k queries).
+            # Open3D's hybrid search is slower than scipy's for a single nearest neighbour at a wide radius (the
+            # pyramid's upsampling).
             if self._nearest is None:
                 from scipy.spatial import cKDTree
 

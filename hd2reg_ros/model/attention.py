@@ -51,7 +51,7 @@ def edge_conv(block: nn.Sequential, x: torch.Tensor, idx: torch.Tensor) -> torch
     edges = (feats @ (w_c - w_e).t()).unsqueeze(1) + (feats @ w_e.t())[idx]  # (N, k, Cout)
     # InstanceNorm2d over the N x k edges of each channel (no affine, no running stats in these blocks).
     edges = normalise_columns(edges.view(-1, edges.shape[2]), norm.eps).view(edges.shape)
-    return act(edges).amax(dim=1).t().unsqueeze(0)  # amax: no arg-max indices (max(dim) is ~15x slower)
+    return act(edges).amax(dim=1).t().unsqueeze(0)  # amax: max(dim) would also compute unused arg-max indices
 
 
 def _in2d(c: int) -> nn.Module:

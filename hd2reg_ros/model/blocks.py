@@ -39,8 +39,8 @@ def max_pool(x: Tensor, inds: Tensor) -> Tensor:
         (Nq, C). Since the shadow row is 0, a query with any shadow neighbour gets max(real..., 0).
 
     Without autograd the maximum is taken column by column of ``inds`` into one (Nq, C) buffer, never
-    materialising the (Nq, H, C) gather (~10x faster on CPU, ``scripts/bench_registration.py --stages``); with it,
-    ``amax`` of the gather (``max(dim).values`` also computes the arg-max indices: ~6x slower).
+    materialising the (Nq, H, C) gather (memory-bound on CPU); with it, ``amax`` of the gather
+    (``max(dim).values`` also computes the arg-max indices, which the forward pass does not need).
     """
     padded = _pad_zero_row(x)
     if torch.is_grad_enabled() and x.requires_grad:
@@ -67,8 +67,9 @@ def nearest_upsample(x: Tensor, upsample_inds: Tensor) -> Tensor:
 
 def normalise_columns(x: Tensor, eps: float) -> Tensor:
     """(x - mean) / sqrt(var + eps) per column of (M, C) x, biased variance, in two passes: mean, then the
-    centred squares. ``torch.var_mean`` over the outer dimension of an (M, C) tensor is ~5x slower on CPU (it
-    reduces across rows with strided reads; 11.5 vs 1.9 ms on 6510 x 512); this is the same arithmetic."""
+    centred squares. ``torch.var_mean`` over the outer dimension of an (M, C) tensor is several times slower on
+    CPU (it reduces across rows with strided reads); this is the same arithmetic (the encoder stage of
+    ``scripts/bench_registration.py --stages``)."""
     centred = x - x.mean(dim=0, keepdim=True)
     return centred * torch.rsqrt(centred.square().mean(dim=0, keepdim=True) + eps)
 

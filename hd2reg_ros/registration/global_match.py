@@ -38,8 +38,8 @@ def nearest_descriptor(queries: np.ndarray, refs: np.ndarray, chunk: int = 4096)
     """(Q,) index of each query's nearest reference descriptor (L2), by matrix products in row chunks.
 
     argmin_j |q - r_j|^2 = argmin_j (|r_j|^2 - 2 q.r_j): one BLAS product per chunk, in float32 (a ranking of
-    unit descriptors; 4x faster than float64). A kd-tree in descriptor dimensions (32+) visits most of its leaves:
-    on 2000 x 2000 keypoints this is ~13x faster (85 -> 6.6 ms, ``scripts/bench_registration.py --stages``)."""
+    unit descriptors). A kd-tree in descriptor dimensions (32+) visits most of its leaves; with the products the
+    whole ``matching`` stage of 2000 x 2000 keypoints is ~15 ms (``scripts/bench_registration.py --stages``)."""
     queries, refs = np.asarray(queries, dtype=np.float32), np.asarray(refs, dtype=np.float32)
     r2 = np.einsum("ij,ij->i", refs, refs)
     out = np.empty(len(queries), dtype=np.int64)
