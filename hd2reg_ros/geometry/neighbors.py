@@ -25,9 +25,12 @@ def _as_points(name: str, points: np.ndarray) -> np.ndarray:
     return points
 
 
-def _check_search(radius: float, limit: int) -> None:
+def _check_radius(radius: float) -> None:
     if not (np.isfinite(radius) and radius > 0):
         raise ValueError(f"radius must be a positive finite distance, got {radius}")
+
+
+def _check_limit(limit: int) -> None:
     if int(limit) != limit or limit < 1:
         raise ValueError(f"limit must be a positive integer, got {limit}")
 
@@ -37,8 +40,7 @@ class RadiusIndex:
 
     def __init__(self, supports: np.ndarray, radius: float, workers: int = -1):
         self.supports = _as_points("supports", supports)
-        if not (np.isfinite(radius) and radius > 0):
-            raise ValueError(f"radius must be a positive finite distance, got {radius}")
+        _check_radius(radius)
         self.radius, self.workers = float(radius), int(workers)
         self._nns = self._tree = self._nearest = None
         if not len(self.supports):
@@ -57,7 +59,7 @@ class RadiusIndex:
         """(Nq, limit) int64: the up-to-``limit`` nearest supports strictly within the radius, nearest first;
         misses hold the shadow index ``len(supports)``."""
         queries = _as_points("queries", queries)
-        _check_search(self.radius, limit)
+        _check_limit(limit)
         limit, n_supports = int(limit), len(self.supports)
         if len(queries) == 0 or n_supports == 0:
             return np.full((len(queries), limit), n_supports, dtype=np.int64)
@@ -96,7 +98,6 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float, l
     Returns:
         (Nq, limit) int64 indices into ``supports``; missing neighbours hold the shadow index ``Ns``.
     """
-    _check_search(radius, limit)
     return RadiusIndex(supports, radius, workers).query(queries, limit)
 
 
@@ -129,7 +130,8 @@ def stacked_radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_length
     if q_lengths.sum() != len(queries) or s_lengths.sum() != len(supports):
         raise ValueError(f"lengths sum to ({q_lengths.sum()}, {s_lengths.sum()}) queries/supports, "
                          f"arrays hold ({len(queries)}, {len(supports)})")
-    _check_search(radius, limit)
+    _check_radius(radius)
+    _check_limit(limit)
     shadow = len(supports)
     out = np.full((len(queries), int(limit)), shadow, dtype=np.int64)
     q_starts = np.concatenate([[0], np.cumsum(q_lengths)])

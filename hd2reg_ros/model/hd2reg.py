@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -55,7 +54,7 @@ class HD2RegNet(nn.Module):
             # their influence tensors through the pyramid's cache, which halves the cost of the finest layer.
             kp = scaled_kernel_points(layer_radius(layer, config.first_voxel, config.conv_radius),
                                       seed=config.kernel_seed + layer, num_points=config.num_kernel_points) \
-                if kernel_points else np.zeros((config.num_kernel_points, 3))
+                if kernel_points else torch.zeros(config.num_kernel_points, 3)
             sigma = config.kp_extent * layer_voxel(layer, config.first_voxel)
             if kind == "simple":
                 blocks.append(SimpleBlock(cin, cout, kp, sigma, config.norm))

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
 from ..geometry.alignment import DegenerateConfigurationError, batched_kabsch, kabsch
 
