@@ -7,6 +7,7 @@ register_node:
       max_range: 100.0
       max_points: 0
       min_points: 200
+      deskew: auto
     registration:
       backend: hd2reg
       seed: 0
@@ -40,12 +41,15 @@ register_node:
       min_fine_pairs: 20
       weighted_svd: true
       refine: gicp
+      gicp_neighbors: 20
     acceptance:
       enabled: true
       hd2reg_min_coarse_inliers: 0
       hd2reg_min_coarse_inlier_ratio: 0.0
       hd2reg_min_overlap: 0.0
-      hd2reg_min_structure_overlap: 0.6
+      hd2reg_min_structure_overlap: 0.35
+      hd2reg_min_visible_structure_overlap: 0.0
+      hd2reg_max_free_space_violation: 0.05
       hd2reg_min_normal_agreement: 0.6
       hd2reg_max_overlap_rmse: 0.0
       hd2reg_min_fine_inlier_ratio: 0.0
@@ -54,8 +58,10 @@ register_node:
       hd2reg_min_inlier_overlap_score: 0.0
       fpfh_min_coarse_inliers: 0
       fpfh_min_coarse_inlier_ratio: 0.0
-      fpfh_min_overlap: 0.0
-      fpfh_min_structure_overlap: 0.6
+      fpfh_min_overlap: 0.4
+      fpfh_min_structure_overlap: 0.35
+      fpfh_min_visible_structure_overlap: 0.0
+      fpfh_max_free_space_violation: 0.05
       fpfh_min_normal_agreement: 0.6
       fpfh_max_overlap_rmse: 0.0
       fpfh_min_fine_inlier_ratio: 0.0

@@ -19,7 +19,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     seq_dir = generate_sequence(args.out, frames=args.frames, seed=args.seed, sequence=args.sequence,
                                 sensor=args.sensor, style=args.style, flat_ground=args.flat_ground,
-                                progress=not args.quiet)
+                                progress=not args.quiet, motion_distortion=args.motion_distortion,
+                                speed=args.speed)
     print(seq_dir)
     return 0
 
@@ -33,7 +34,8 @@ def cmd_bag(args: argparse.Namespace) -> int:
     if len(seq) == 0:
         raise SystemExit(f"{args.seq_dir}: no scans found")
     T_base_lidar = make_transform(np.eye(3), [0.0, 0.0, args.lidar_height])
-    clouds = ((int(seq.times_ns[i]), *seq.scan(i)) for i in range(len(seq)))
+    # Per-point times (point_times/, a motion-distorted sequence) become the PointCloud2 field t (uint32 ns).
+    clouds = ((int(seq.times_ns[i]), *seq.scan(i), seq.point_times_ns(i)) for i in range(len(seq)))
     odometry = None
     if seq.poses_lidar is not None:
         # Ground truth of the base frame in an odom frame that coincides with the base at the first scan.
@@ -56,6 +58,8 @@ def cmd_odometry(args: argparse.Namespace) -> int:
         config = config.with_overrides({"odometry.step": args.step})
     if args.strategy is not None:
         config = config.with_overrides({"odometry.strategy": args.strategy})
+    if args.deskew is not None:
+        config = config.with_overrides({"preprocess.deskew": args.deskew})
     step = config.odometry.step
     source = open_sequence(args.input, args.topic)
     for note in source.notes:
@@ -63,7 +67,7 @@ def cmd_odometry(args: argparse.Namespace) -> int:
     n_used = (source.n_frames + step - 1) // step
     if args.max_frames:
         n_used = min(n_used, args.max_frames)
-    frames = source.frames(step)
+    frames = source.timed_frames(step)  # with per-point times where the input has them (preprocess.deskew)
     if args.max_frames:
         frames = (f for i, f in zip(range(args.max_frames), frames))
 
@@ -83,6 +87,8 @@ def cmd_odometry(args: argparse.Namespace) -> int:
                                             "strategy": config.odometry.strategy,
                                             "input": str(source.path), "input_frames": n_used,
                                             "status_counts": run.status_counts(),
+                                            "deskew": {"mode": config.preprocess.deskew,
+                                                       **odom.deskewer.counts},
                                             "path_counts": run.status_counts(with_path=True)})
     print(format_metrics_table(metrics))
     print(f"wrote {Path(args.out).resolve()}/{{poses_kitti.txt, poses_tum.txt, metrics.json, trajectory.png}}")
@@ -171,7 +177,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = load_train_config(args.config)
     trainer = Trainer(config, args.out, device=args.device, progress=not args.quiet)
     metrics = trainer.run(max_steps=args.max_steps, resume=args.resume)
-    print(dumps_strict(metrics, indent=2, default=str))
+    if trainer.is_main:  # under torchrun: rank 0 reports
+        print(dumps_strict(metrics, indent=2, default=str))
     return 0
 
 
@@ -244,8 +251,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--sequence", default="00")
     s.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64")
-    s.add_argument("--style", choices=["urban", "suburban", "road"], default="urban")
+    s.add_argument("--style", choices=["urban", "suburban", "road", "campus"], default="urban")
     s.add_argument("--flat-ground", action="store_true", help="perfectly flat ground (harder for local methods)")
+    s.add_argument("--motion-distortion", action="store_true",
+                   help="record each sweep while the sensor moves (stamp = sweep start); per-point times in "
+                        "point_times/%%06d.bin (uint32 ns since the stamp)")
+    s.add_argument("--speed", type=float, default=None,
+                   help="constant speed [m/s] (default: a smooth 5-15 m/s); e.g. 15 for a fast vehicle")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_synth)
 
@@ -266,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--step", type=int, default=None, help="register every K-th frame (default: config)")
     o.add_argument("--strategy", choices=["tracked", "every_frame"], default=None,
                    help="odometry.strategy (default: config, tracked)")
+    o.add_argument("--deskew", choices=["auto", "on", "off"], default=None,
+                   help="preprocess.deskew: per-point times (bag field t/time/timestamp/offset_time, KITTI "
+                        "point_times/) deskew each frame to its stamp (default: config, auto)")
     o.add_argument("--config", default=None, help="YAML configuration (plain or ROS parameter layout)")
     o.add_argument("--topic", default=None, help="PointCloud2 topic of a bag (auto-detected when unique)")
     o.add_argument("--max-frames", type=int, default=0, help="stop after this many registered frames")
@@ -324,7 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--quiet", action="store_true")
     rp.set_defaults(func=cmd_replay)
 
-    t = sub.add_parser("train", help="train the HD2Reg network (resumable, CPU or CUDA)")
+    t = sub.add_parser("train", help="train the HD2Reg network (resumable, CPU or CUDA; data-parallel under "
+                                     "torchrun: torchrun --nproc-per-node W -m hd2reg_ros.cli train ...)")
     t.add_argument("--config", default=None, help="training YAML, e.g. config/train_lidar.yaml")
     t.add_argument("--out", required=True, help="run folder: last.pt, best.pt, train_log.jsonl")
     t.add_argument("--max-steps", type=int, default=None, help="stop at this step (default: the config's)")

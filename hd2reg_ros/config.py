@@ -25,6 +25,10 @@ class PreprocessConfig(_Section):
     max_range: float = Field(100.0, gt=0.0, description="drop points farther than this [m]")
     max_points: int = Field(0, ge=0, description="random cap on points after cropping (0 = no cap)")
     min_points: int = Field(200, ge=3, description="fewer points than this after cleaning: reject the frame")
+    deskew: Literal["auto", "on", "off"] = Field(
+        "auto", description="odometry: move each point to the frame stamp's pose with the motion model's velocity "
+                            "and the cloud's per-point times (auto: when the cloud has them; on: require them, a "
+                            "frame without is rejected; off: ignore them)")
 
     @model_validator(mode="after")
     def _ranges(self) -> "PreprocessConfig":
@@ -194,6 +198,9 @@ class HD2RegConfig(_Section):
     weighted_svd: bool = Field(True, description="weight the SVD by S^L * O of both points")
     refine: Literal["none", "gicp"] = Field("gicp", description="small_gicp GICP from the local stage's result "
                                                                 "('none': the paper's pipeline, SVD last)")
+    gicp_neighbors: int = Field(20, ge=5, description="neighbours of each GICP covariance (small_gicp's default "
+                                                      "10 leaves 16-beam rings' covariances near-degenerate: "
+                                                      "scripts/bench_sensors.py, docs/SENSORS.md)")
 
 
 class RegistrationConfig(_Section):
@@ -218,8 +225,15 @@ class AcceptanceConfig(_Section):
                                                   "F^H match below this: reject")
     hd2reg_min_overlap: float = Field(0.0, ge=0.0, le=1.0, description="hd2reg: fraction of source points within "
                                       "two voxels of the target after alignment below this: reject")
-    hd2reg_min_structure_overlap: float = Field(0.6, ge=0.0, le=1.0, description="hd2reg: the same fraction over "
+    hd2reg_min_structure_overlap: float = Field(0.35, ge=0.0, le=1.0, description="hd2reg: the same fraction over "
                                                 "source points on non-horizontal surfaces below this: reject")
+    hd2reg_min_visible_structure_overlap: float = Field(0.0, ge=0.0, le=1.0, description="hd2reg: the structure "
+                                                "overlap over the source points the target's sensor could have "
+                                                "seen (not outside its view or behind its returns) below this: "
+                                                "reject")
+    hd2reg_max_free_space_violation: float = Field(0.05, ge=0.0, le=1.0, description="hd2reg: fraction of those "
+                                                "points in space the target saw through (in front of its first "
+                                                "return) above this: reject")
     hd2reg_min_normal_agreement: float = Field(0.6, ge=0.0, le=1.0, description="hd2reg: fraction of overlapping "
                                                "points whose normal agrees with the target's within 30 deg, below "
                                                "this: reject")
@@ -237,10 +251,17 @@ class AcceptanceConfig(_Section):
     fpfh_min_coarse_inliers: int = Field(0, ge=0, description="fpfh: fewer RANSAC inliers: reject")
     fpfh_min_coarse_inlier_ratio: float = Field(0.0, ge=0.0, le=1.0, description="fpfh: RANSAC fitness (coarse "
                                                 "source points within the RANSAC distance) below this: reject")
-    fpfh_min_overlap: float = Field(0.0, ge=0.0, le=1.0, description="fpfh: fraction of source points within "
+    fpfh_min_overlap: float = Field(0.4, ge=0.0, le=1.0, description="fpfh: fraction of source points within "
                                     "two ICP voxels of the target after alignment below this: reject")
-    fpfh_min_structure_overlap: float = Field(0.6, ge=0.0, le=1.0, description="fpfh: the same fraction over "
+    fpfh_min_structure_overlap: float = Field(0.35, ge=0.0, le=1.0, description="fpfh: the same fraction over "
                                               "source points on non-horizontal surfaces below this: reject")
+    fpfh_min_visible_structure_overlap: float = Field(0.0, ge=0.0, le=1.0, description="fpfh: the structure "
+                                                "overlap over the source points the target's sensor could have "
+                                                "seen (not outside its view or behind its returns) below this: "
+                                                "reject")
+    fpfh_max_free_space_violation: float = Field(0.05, ge=0.0, le=1.0, description="fpfh: fraction of those "
+                                                "points in space the target saw through (in front of its first "
+                                                "return) above this: reject")
     fpfh_min_normal_agreement: float = Field(0.6, ge=0.0, le=1.0, description="fpfh: fraction of overlapping "
                                              "points whose normal agrees with the target's within 30 deg, below "
                                              "this: reject")
@@ -427,13 +448,18 @@ class DataSection(_Section):
     train_seeds: list[int] = Field(default_factory=lambda: list(range(100, 140)),
                                    description="synthetic world seeds used for training")
     val_seeds: list[int] = Field(default_factory=lambda: [900, 901], description="held-out synthetic world seeds")
-    styles: list[Literal["urban", "suburban", "road"]] = Field(
+    styles: list[Literal["urban", "suburban", "road", "campus"]] = Field(
         default_factory=lambda: ["urban", "suburban", "road"], description="synthetic scene styles")
-    sensors: list[Literal["hdl64", "vlp32", "vlp16"]] = Field(
-        default_factory=lambda: ["hdl64", "vlp32", "vlp16"], description="synthetic sensor models")
+    sensors: list[Literal["hdl64", "vlp32", "vlp16", "os1_64", "os1_128", "os0_128", "avia", "mid360"]] = Field(
+        default_factory=lambda: ["hdl64", "vlp32", "vlp16"], description="synthetic sensor models "
+                                                                         "(data/synthetic/sensor.py presets)")
     distance_ranges: list[list[float]] = Field(
         default_factory=lambda: [[0.5, 3.0], [8.0, 10.5]],
         description="pair distance ranges [m]: short odometry steps and the KITTI protocol (~10 m)")
+    turned_fraction: float = Field(0.0, ge=0.0, le=1.0, description="synthetic: share of pairs whose source is "
+                                   "scanned from a turned and tilted pose (the Livox protocol's viewpoint change)")
+    max_turn_deg: float = Field(60.0, ge=0.0, description="synthetic turned pairs: yaw bound [deg]")
+    max_tilt_deg: float = Field(10.0, ge=0.0, description="synthetic turned pairs: roll / pitch bound [deg]")
     pairs_per_world: int = Field(50, ge=1, description="pairs drawn from one synthetic world")
     max_points: int = Field(20000, ge=100, description="cap on voxelised points per cloud")
     min_correspondences: int = Field(256, ge=0, description="pairs with fewer GT correspondences are redrawn")

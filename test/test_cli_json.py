@@ -35,7 +35,9 @@ def clouds(tmp_path_factory):
     """An empty, an all-NaN and a good source/target pair, written as .bin, .pcd and .ply."""
     root = tmp_path_factory.mktemp("clouds")
     rng = np.random.default_rng(7)
-    scene = structured_scene(5)
+    # The acceptance reads a cloud as a scan from its origin (its free-space test): the origin 1.73 m above the
+    # ground, where a vehicle's LiDAR sits, not inside the ground slab.
+    scene = structured_scene(5) - [0.0, 0.0, 1.73]
     T_gt = random_transform(rng, max_angle_deg=15.0, max_translation=2.0)
     files = {
         "empty_bin": write_points(root / "empty.bin", np.zeros((0, 3))),

@@ -52,3 +52,19 @@ def test_shipped_yaml_matches_the_schema():
         # unknown keys or bad values raise
         (load_train_config if path.name.startswith("train") else load_config)(path)
     assert load_config(Path(__file__).resolve().parents[1] / "config" / "register_node.yaml") == Config()
+
+
+def test_training_data_and_cli_choices_are_the_synthetic_presets():
+    from typing import get_args
+
+    from hd2reg_ros.cli import build_parser
+    from hd2reg_ros.config import DataSection
+    from hd2reg_ros.data.synthetic.scene import STYLES
+    from hd2reg_ros.data.synthetic.sensor import SENSORS
+
+    fields = DataSection.model_fields
+    assert set(get_args(get_args(fields["sensors"].annotation)[0])) == set(SENSORS)
+    assert set(get_args(get_args(fields["styles"].annotation)[0])) == set(STYLES)
+    synth = build_parser()._subparsers._group_actions[0].choices["synth"]
+    style = next(a for a in synth._actions if a.dest == "style")
+    assert set(style.choices) == set(STYLES)

@@ -4,7 +4,8 @@ Read: ROS 2 bags (a folder with ``metadata.yaml``, or a single ``.mcap`` / ``.db
 ``.bag`` file, e.g. KITTI bags made by kitti2bag; their message definitions come from the bag's connections).
 Written: ROS 2 bags (MCAP or SQLite3).
 
-Writing: PointCloud2 clouds (encoded by :func:`encode_pointcloud2`), optional ground truth as
+Writing: PointCloud2 clouds (encoded by :func:`encode_pointcloud2`; per-point times, when given, as the uint32
+field ``t`` in ns since the header stamp, Ouster's layout), optional ground truth as
 ``nav_msgs/msg/Odometry`` (pose = ``T_odom_base``) and an optional static ``T_base_lidar`` on ``/tf_static``
 declared with transient-local offered QoS, so ``ros2 bag play`` re-offers it the way tf2's static listener needs.
 Reading: clouds with their *header* stamps (the bag timestamp is record time), odometry, static transforms and raw
@@ -72,6 +73,8 @@ class CloudFrame:
 
     stamp_ns: header stamp (int ns). frame_id: header frame. xyz: (N, 3) float64 in that frame, finite rows only.
     intensity: (N,) float32 or None. n_nonfinite: rows dropped for NaN/Inf xyz.
+    time_ns: (N,) int64 per-point times in ns relative to the header stamp, or None (no time field, or one that
+    could not be read: ``time_note`` says why; see :mod:`hd2reg_ros.data.pointcloud2`).
     """
 
     stamp_ns: int
@@ -79,6 +82,8 @@ class CloudFrame:
     xyz: np.ndarray
     intensity: np.ndarray | None
     n_nonfinite: int
+    time_ns: np.ndarray | None = None
+    time_note: str = ""
 
 
 def _split_ns(stamp_ns: int) -> tuple[int, int]:
@@ -96,8 +101,9 @@ def _header(ts: Any, stamp_ns: int, frame_id: str) -> Any:
     return ts.types["std_msgs/msg/Header"](stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
 
 
-def _cloud_msg(ts: Any, stamp_ns: int, frame_id: str, xyz: np.ndarray, intensity: np.ndarray | None) -> Any:
-    enc = encode_pointcloud2(xyz, intensity)
+def _cloud_msg(ts: Any, stamp_ns: int, frame_id: str, xyz: np.ndarray, intensity: np.ndarray | None,
+               time_ns: np.ndarray | None = None) -> Any:
+    enc = encode_pointcloud2(xyz, intensity, time_ns)
     Field = ts.types["sensor_msgs/msg/PointField"]
     return ts.types[POINTCLOUD2](
         header=_header(ts, stamp_ns, frame_id),
@@ -151,7 +157,7 @@ def _tf_msg(ts: Any, stamp_ns: int, T_parent_child: np.ndarray, parent: str, chi
 
 def write_bag(
     path: str | Path,
-    clouds: Iterable[tuple[int, np.ndarray, np.ndarray | None]],
+    clouds: Iterable[tuple],
     *,
     frame_id: str = "velodyne",
     topic: str = "/points",
@@ -164,8 +170,9 @@ def write_bag(
 ) -> Path:
     """Write a ROS 2 bag (version 9 metadata) at ``path``, which must not exist yet.
 
-    clouds: ``(stamp_ns, xyz (N, 3) in frame_id, intensity (N,) or None)``; header stamp and bag timestamp are both
-        ``stamp_ns``. Streamed: a generator is consumed once.
+    clouds: ``(stamp_ns, xyz (N, 3) in frame_id, intensity (N,) or None)``, optionally with a fourth item, the
+        per-point times (N,) in integer ns after the stamp (or None), written as the uint32 field ``t``; header
+        stamp and bag timestamp are both ``stamp_ns``. Streamed: a generator is consumed once.
     odometry: ``(stamp_ns, T_odom_base (4, 4))`` ground truth written as nav_msgs/Odometry (header ``odom_frame``,
         child ``base_frame``, zero twist and covariances), merged with the clouds in stamp order.
     T_base_lidar: (4, 4) maps ``frame_id`` into ``base_frame``; written once on ``/tf_static`` (transient local),
@@ -176,7 +183,7 @@ def write_bag(
         raise ValueError(f"storage must be one of {sorted(_STORAGES)}, got {storage!r}")
     path = Path(path)
     ts = typestore()
-    streams: list[Iterable[tuple[int, str, Any]]] = [((int(s), "cloud", (xyz, i)) for s, xyz, i in clouds)]
+    streams: list[Iterable[tuple[int, str, Any]]] = [((int(c[0]), "cloud", tuple(c[1:])) for c in clouds)]
     if odometry is not None:
         streams.append((int(s), "odom", T) for s, T in odometry)
     # heapq.merge keeps both streams lazy and interleaves them by stamp, as a recorder would have.
@@ -197,8 +204,8 @@ def write_bag(
                 writer.write(tf_conn, stamp_ns, ts.serialize_cdr(tf, TFMESSAGE))
                 tf_pending = False
             if kind == "cloud":
-                xyz, intensity = payload
-                msg = _cloud_msg(ts, stamp_ns, frame_id, xyz, intensity)
+                xyz, intensity = payload[0], payload[1]
+                msg = _cloud_msg(ts, stamp_ns, frame_id, xyz, intensity, payload[2] if len(payload) > 2 else None)
                 writer.write(cloud_conn, stamp_ns, ts.serialize_cdr(msg, POINTCLOUD2))
             else:
                 msg = _odom_msg(ts, stamp_ns, payload, odom_frame, base_frame)
@@ -328,6 +335,8 @@ def _iter_clouds(path: Path, topic: str) -> Iterator[CloudFrame]:
                 xyz=cloud.xyz,
                 intensity=cloud.intensity,
                 n_nonfinite=cloud.n_nonfinite,
+                time_ns=cloud.time_ns,
+                time_note=cloud.time_note,
             )
 
 

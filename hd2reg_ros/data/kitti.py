@@ -7,6 +7,14 @@ Layout (standard)::
     root/sequences/NN/times.txt           one stamp per scan, seconds
     root/poses/NN.txt                     camera-0 poses P_i = T_cam0_0_cam0_i (3x4 row-major, see pose_files)
 
+Optional, beside it (motion-distorted sweeps, e.g. ``hd2reg synth --motion-distortion``)::
+
+    root/sequences/NN/point_times/%06d.bin  little-endian uint32 per point: its firing time in ns after the scan's
+                                            stamp in times.txt, in the order of velodyne/%06d.bin
+
+The same numbers as the ``t`` field (Ouster layout) that ``hd2reg bag`` writes into each PointCloud2. KITTI tools
+ignore the extra folder; KITTI's own scans have none (they are motion-compensated already).
+
 LiDAR poses follow ``T_lidar0_lidari = inv(Tr) @ P_i @ Tr``; the writer applies the inverse mapping, so
 writer and reader round-trip each other. A flat folder (``*.bin``, ``poses.txt``, ``calib.txt`` side by side)
 is read as well, and so are 3-column (12 bytes/point, xyz only) scan files.
@@ -51,6 +59,9 @@ _P_SEQ00 = {
     "P2": [718.856, 0.0, 607.1928, 45.38225, 0.0, 718.856, 185.2157, -0.1130887, 0.0, 0.0, 1.0, 0.003779761],
     "P3": [718.856, 0.0, 607.1928, -337.2877, 0.0, 718.856, 185.2157, 2.369057, 0.0, 0.0, 1.0, 0.004915215],
 }
+
+POINT_TIMES_DIR = "point_times"
+"""Folder of the per-point firing times beside ``velodyne/`` (module docstring)."""
 
 DEFAULT_PERIOD_NS = 100_000_000
 """Scan period assumed when a sequence has no times.txt (KITTI's Velodyne runs at 10 Hz)."""
@@ -220,6 +231,24 @@ class KittiSequence:
         """Scan i: xyz (N, 3) float64 in the LiDAR frame, intensity (N,) float32 or None (3-column file)."""
         return read_bin(self.scan_paths[i], self.bin_columns)
 
+    @property
+    def has_point_times(self) -> bool:
+        """Whether the sequence stores per-point times (``point_times/``)."""
+        return (self.seq_dir / POINT_TIMES_DIR).is_dir()
+
+    def point_times_ns(self, i: int) -> np.ndarray | None:
+        """Scan i's per-point times: (N,) int64 ns after its stamp, or None when it has none stored.
+
+        Raises ValueError for a file whose size is not a whole number of uint32 values. Whether there is one per
+        point is for the user to judge (the odometry rejects a frame whose counts differ, with the reason)."""
+        path = self.seq_dir / POINT_TIMES_DIR / f"{self.scan_paths[i].stem}.bin"
+        if not path.is_file():
+            return None
+        raw = path.read_bytes()
+        if len(raw) % 4:
+            raise ValueError(f"{path}: {len(raw)} bytes is not a whole number of uint32 times")
+        return np.frombuffer(raw, dtype="<u4").astype(np.int64)
+
 
 def write_kitti_sequence(root: str | Path, sequence: str,
                          scans: Iterable[tuple[np.ndarray, np.ndarray | None]],
@@ -231,7 +260,8 @@ def write_kitti_sequence(root: str | Path, sequence: str,
         root: dataset root (``sequences/`` and ``poses/`` are created below it).
         sequence: sequence name, e.g. ``'00'``.
         scans: N pairs (xyz (M, 3) LiDAR frame, intensity (M,) or None -> zeros), consumed lazily, so a
-            generator streams scans to disk; stored as float32 x, y, z, intensity.
+            generator streams scans to disk; stored as float32 x, y, z, intensity. A triple adds the per-point
+            times (M,) in ns after the scan's stamp, stored in ``point_times/`` (module docstring).
         poses_lidar: (N, 4, 4) LiDAR poses, by KITTI convention relative to the first scan (T_lidar0_lidari);
             written as camera-0 poses P_i = Tr @ T @ inv(Tr).
         times_ns: (N,) integer ns stamps; or times_s: (N,) seconds (rounded to whole ns); default 0.1 s steps.
@@ -256,21 +286,38 @@ def write_kitti_sequence(root: str | Path, sequence: str,
     seq_dir = root / "sequences" / sequence
     velodyne = seq_dir / "velodyne"
     velodyne.mkdir(parents=True, exist_ok=True)
-    count = 0
-    for count, (xyz, intensity) in enumerate(scans, 1):
+    point_times = seq_dir / POINT_TIMES_DIR
+    count, timed = 0, set()
+    for count, scan in enumerate(scans, 1):
         if count > n:
             raise ValueError(f"more scans than the {n} poses")
+        xyz, intensity = scan[0], scan[1]
         xyz = np.asarray(xyz).reshape(-1, 3)
         block = np.zeros((len(xyz), 4), dtype=np.float32)
         block[:, :3] = xyz
         if intensity is not None:
             block[:, 3] = np.asarray(intensity).reshape(-1)
         block.tofile(velodyne / f"{count - 1:06d}.bin")
+        if len(scan) > 2 and scan[2] is not None:
+            times = np.asarray(scan[2]).reshape(-1)
+            if len(times) != len(xyz):
+                raise ValueError(f"scan {count - 1}: {len(times)} point times for {len(xyz)} points")
+            if len(times) and (times.min() < 0 or times.max() > np.iinfo(np.uint32).max):
+                raise ValueError(f"scan {count - 1}: point times must be in [0, 2^32) ns after the stamp")
+            point_times.mkdir(exist_ok=True)
+            times.astype("<u4").tofile(point_times / f"{count - 1:06d}.bin")
+            timed.add(count - 1)
     if count != n:
         raise ValueError(f"{count} scans for {n} poses")
     for stale in velodyne.glob("*.bin"):  # left by an earlier, longer sequence; readers would count them
         if not (stale.stem.isdigit() and int(stale.stem) < n):
             stale.unlink()
+    if point_times.is_dir():  # times of an earlier sequence written here belong to other scans
+        for stale in point_times.glob("*.bin"):
+            if not (stale.stem.isdigit() and int(stale.stem) in timed):
+                stale.unlink()
+        if not timed and not any(point_times.iterdir()):
+            point_times.rmdir()
 
     lines = [f"{key}: " + " ".join("%.12e" % v for v in values) for key, values in _P_SEQ00.items()]
     lines.append("Tr: " + " ".join(_FMT % v for v in Tr[:3, :].reshape(-1)))

@@ -1,12 +1,14 @@
 """One reader for the two kinds of sequence a user has: a KITTI-layout folder or a bag (ROS 1 or ROS 2).
 
-Both yield ``(stamp_ns, xyz)`` frames in the LiDAR frame and, when they carry it, ground truth as LiDAR poses
-``T_lidar0_lidari``. A bag's ground truth is the ``nav_msgs/Odometry`` of the base frame; the LiDAR pose follows from
+Both yield ``(stamp_ns, xyz)`` frames in the LiDAR frame (``timed_frames``: plus each point's time in ns relative to
+the stamp, from a KITTI folder's ``point_times/`` or a cloud's time field, None without) and, when they carry it,
+ground truth as LiDAR poses ``T_lidar0_lidari``. A bag's ground truth is the ``nav_msgs/Odometry`` of the base frame; the LiDAR pose follows from
 the ``base <- lidar`` transform on ``/tf_static`` (identity when the bag has none, which is then reported).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,17 +31,31 @@ class SequenceSource:
 
     def frames(self, step: int = 1) -> Iterator[tuple[int, np.ndarray]]:
         """Every ``step``-th frame as (stamp_ns, xyz (N, 3) float64), in order."""
+        for stamp_ns, xyz, _ in self.timed_frames(step):
+            yield stamp_ns, xyz
+
+    def timed_frames(self, step: int = 1) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
+        """Every ``step``-th frame as (stamp_ns, xyz (N, 3) float64, per-point times (N,) int64 ns relative to the
+        stamp or None), in order. A bag cloud whose time field cannot be read gives None and a warning (once per
+        kind of reason), so a run without deskew is never silent about it."""
         if self.kind == "kitti":
             seq = self._kitti
             for i in range(0, len(seq), step):
                 xyz, _ = seq.scan(i)
-                yield int(seq.times_ns[i]), xyz
+                yield int(seq.times_ns[i]), xyz, seq.point_times_ns(i)
         else:
             from .bag import read_clouds
 
+            warned: set[str] = set()
             for i, frame in enumerate(read_clouds(self.path, self.topic)):
-                if i % step == 0:
-                    yield frame.stamp_ns, frame.xyz
+                if i % step:
+                    continue
+                kind = frame.time_note.split(":")[0]
+                if frame.time_note and kind not in warned:
+                    warned.add(kind)
+                    warnings.warn(f"{self.path}: cloud at {frame.stamp_ns}: {frame.time_note}; its per-point "
+                                  "times are not used (and such frames are not deskewed)", stacklevel=2)
+                yield frame.stamp_ns, frame.xyz, frame.time_ns
 
 
 def _not_an_input(path: Path) -> str:

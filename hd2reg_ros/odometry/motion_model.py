@@ -25,6 +25,12 @@ frame), for translation (acceleration bound ``a``) and, with the angular-acceler
 
 So the tolerance grows with dt only as the bounded acceleration (and the velocity's own noise) allow, and never
 beyond the cap.
+
+The deskew (:mod:`.deskew`) uses ``deskew_twist``, the twist smoothed over time (weight of a new measurement over
+``dt``: ``1 - exp(-dt / DESKEW_SMOOTHING_S)``, about one half at 10 Hz), not the last one: a deskew with the last
+frame's velocity closes a loop (its velocity error bends the next sweep, whose registration errs the other way)
+that on the 15 m/s benchmark drive oscillated frame to frame and grew until tracking failed (roll rate +-1 -> +-9
+deg/s within 40 frames, 39 of 200 frames off the tracking path); smoothed, the loop gain is below one.
 """
 
 from __future__ import annotations
@@ -36,6 +42,9 @@ from scipy.spatial.transform import Rotation
 
 from ..config import OdometryConfig
 from ..geometry.se3 import rotation_angle_deg
+
+DESKEW_SMOOTHING_S = 0.15
+"""Time constant of ``MotionModel.deskew_twist`` (s; module docstring)."""
 
 
 def _hat(w: np.ndarray) -> np.ndarray:
@@ -94,6 +103,7 @@ class MotionModel:
         self.twist: np.ndarray | None = None  # (6,) body-frame (v [m/s], omega [rad/s])
         self.t_ref_ns: int | None = None  # midpoint of the interval the twist was measured over
         self.interval_s: float = 0.0  # length of that interval
+        self.deskew_twist: np.ndarray | None = None  # the twist smoothed over time, for the deskew
 
     @property
     def known(self) -> bool:
@@ -107,6 +117,11 @@ class MotionModel:
         self.twist = se3_log(T_motion) / dt
         self.t_ref_ns = (t0_ns + t1_ns) // 2
         self.interval_s = dt
+        if self.deskew_twist is None:
+            self.deskew_twist = self.twist.copy()
+        else:
+            weight = 1.0 - np.exp(-dt / DESKEW_SMOOTHING_S)
+            self.deskew_twist = weight * self.twist + (1.0 - weight) * self.deskew_twist
 
     def twist_of(self, T_motion: np.ndarray, dt: float) -> np.ndarray:
         return se3_log(T_motion) / dt

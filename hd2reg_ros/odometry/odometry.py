@@ -1,6 +1,8 @@
 """The tracker: consecutive frames -> poses, by header stamps, through the motion model and the one gate.
 
-``Odometry(registrar, config).add(stamp_ns, xyz) -> OdometryStep``. Each frame is registered onto the *anchor*,
+``Odometry(registrar, config).add(stamp_ns, xyz, point_times_ns=None) -> OdometryStep``. A cloud with per-point
+times is first deskewed to its stamp with the motion model's velocity (:mod:`.deskew`, ``preprocess.deskew``;
+both strategies, in :meth:`FrameTracker._admit`). Each frame is registered onto the *anchor*,
 the last accepted frame (its prepared features are reused, never recomputed). Every number that depends on time
 comes from :mod:`.motion_model` (prediction, limits, tolerances, bridging horizon, all from the stamps), and
 every result passes :func:`.gate.judge`:
@@ -46,6 +48,7 @@ from ..geometry.se3 import invert
 from ..registration.preprocess import CleanedCloud, clean_cloud
 from ..registration.result import RegistrationResult
 from . import gate
+from .deskew import Deskew
 from .motion_model import MotionModel, deviation
 
 
@@ -91,35 +94,45 @@ class _Candidate:
 
 
 class FrameTracker(ABC):
-    """What every tracker shares: ``add`` (timed) and the admission of a frame (stamp order, cleaning, enough
-    points). Subclasses set ``config``, ``bridge_sparse``, ``_rng``, ``_last_stamp`` and implement ``_add``."""
+    """What every tracker shares: ``add`` (timed) and the admission of a frame (stamp order, deskew, cleaning,
+    enough points). Subclasses set ``config``, ``bridge_sparse``, ``motion``, ``deskewer``, ``_rng``,
+    ``_last_stamp`` and implement ``_add``."""
 
     config: Config
     bridge_sparse: bool
+    motion: MotionModel
+    deskewer: Deskew
 
-    def add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
-        """Register one frame. xyz: (N, 3) sensor frame. Never raises for bad clouds; returns a status instead."""
+    def add(self, stamp_ns: int, xyz: np.ndarray, point_times_ns: np.ndarray | None = None) -> OdometryStep:
+        """Register one frame. xyz: (N, 3) sensor frame; point_times_ns: (N,) each point's time in ns relative to
+        ``stamp_ns`` (a motion-distorted sweep, deskewed per ``preprocess.deskew``), or None. Never raises for bad
+        clouds; returns a status instead."""
         t0 = time.perf_counter()
-        step = self._add(int(stamp_ns), xyz)
+        step = self._add(int(stamp_ns), xyz, point_times_ns)
         step.processing_ms = (time.perf_counter() - t0) * 1e3
         return step
 
     @abstractmethod
-    def _add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
+    def _add(self, stamp_ns: int, xyz: np.ndarray, point_times_ns: np.ndarray | None) -> OdometryStep:
         """The step of one frame (``add`` times it)."""
 
     @abstractmethod
     def close(self) -> None:
         """Finish what runs beside the caller."""
 
-    def _admit(self, stamp_ns: int, xyz: np.ndarray, started: bool) -> CleanedCloud | OdometryStep:
-        """The cleaned cloud, or the ``rejected`` step: a stamp not after the last one, a malformed array, too few
-        points to start (or, without ``bridge_sparse``, at all)."""
+    def _admit(self, stamp_ns: int, xyz: np.ndarray, started: bool,
+               point_times_ns: np.ndarray | None = None) -> CleanedCloud | OdometryStep:
+        """The deskewed, cleaned cloud, or the ``rejected`` step: a stamp not after the last one, per-point times
+        missing (``preprocess.deskew: on``) or unusable, a malformed array, too few points to start (or, without
+        ``bridge_sparse``, at all). Deskewed before cleaning, which drops rows the times belong to."""
         if self._last_stamp is not None and stamp_ns <= self._last_stamp:
             return OdometryStep(stamp_ns, REJECTED, None, None,
                                 f"stamp {stamp_ns} not after the previous frame's {self._last_stamp}")
         try:
-            cloud = clean_cloud(xyz, self.config.preprocess, self._rng)
+            used = self.deskewer.apply(self.config.preprocess.deskew, xyz, point_times_ns, self.motion.deskew_twist)
+            # Times but no velocity yet: kept, so that the first motion's velocity can deskew it (``_late``).
+            self._waiting = (xyz, point_times_ns) if self.deskewer.waiting else None
+            cloud = clean_cloud(used, self.config.preprocess, self._rng)
         except ValueError as e:
             return OdometryStep(stamp_ns, REJECTED, None, None, str(e))
         if cloud.n_points < self.config.preprocess.min_points:
@@ -129,6 +142,13 @@ class FrameTracker(ABC):
             if not self.bridge_sparse:
                 return OdometryStep(stamp_ns, REJECTED, None, None, f"too few points ({cloud.n_points})")
         return cloud
+
+    def _late(self, raw: tuple[np.ndarray, np.ndarray] | None, twist: np.ndarray) -> np.ndarray | None:
+        """A frame admitted with times before a velocity was known (``raw`` = its points and times), deskewed with
+        ``twist`` and cleaned; None when there is none."""
+        if raw is None:
+            return None
+        return clean_cloud(self.deskewer.late(*raw, twist), self.config.preprocess, self._rng).xyz
 
 
 class Odometry(FrameTracker):
@@ -142,6 +162,7 @@ class Odometry(FrameTracker):
         self.config = config or Config()
         self.bridge_sparse = bridge_sparse
         self.motion = MotionModel()
+        self.deskewer = Deskew()
         self.reset()
 
     def reset(self) -> None:
@@ -151,6 +172,7 @@ class Odometry(FrameTracker):
         self.motion.reset()
         self._last_pose: np.ndarray | None = None
         self._last_stamp: int | None = None
+        self._waiting = self._prepared_waiting = None  # a frame with times admitted before a velocity was known
         self._index = 0  # frames after the origin (diagnostics only: no limit or tolerance counts frames)
         self._bridged = 0  # consecutive frames published without an accepted measurement (diagnostics only)
         self._rng = np.random.default_rng(self.config.registration.seed)
@@ -162,8 +184,8 @@ class Odometry(FrameTracker):
         """Re-seed the cleaning cap's generator (``preprocess.max_points``) without restarting the trajectory."""
         self._rng = np.random.default_rng(seed)
 
-    def _add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
-        cloud = self._admit(stamp_ns, xyz, started=self._anchor is not None)
+    def _add(self, stamp_ns: int, xyz: np.ndarray, point_times_ns: np.ndarray | None) -> OdometryStep:
+        cloud = self._admit(stamp_ns, xyz, self._anchor is not None, point_times_ns)
         if isinstance(cloud, OdometryStep):
             return cloud
         too_few = cloud.n_points < self.config.preprocess.min_points
@@ -183,6 +205,7 @@ class Odometry(FrameTracker):
             return self._bridge(stamp_ns, predicted, dt, f"too few points ({cloud.n_points})", None, None)
 
         prepared = self.registrar.prepare(cloud.xyz)
+        self._prepared_waiting = self._waiting
         result = self.registrar.register_prepared(prepared, anchor.prepared,
                                                   predicted if c.use_prior_as_initial_guess else None)
         tol = self.motion.tolerance(c, anchor.stamp_ns, dt)
@@ -239,7 +262,12 @@ class Odometry(FrameTracker):
         pose = self._anchor.T_world @ T
         step = OdometryStep(stamp_ns, OK, pose, invert(self._last_pose) @ pose, reason.rstrip("; "), result, 0.0,
                             anchor_ns, "register")
+        first = not self.motion.known
         self.motion.update(T, anchor_ns, stamp_ns)
+        if first and self._prepared_waiting is not None:
+            # The first motion, measured between two sweeps distorted alike, gives the velocity: the new anchor is
+            # prepared again deskewed with it, so the next (deskewed) frame is not registered onto a distorted one.
+            prepared = self.registrar.prepare(self._late(self._prepared_waiting, self.motion.deskew_twist))
         self._set_anchor(stamp_ns, prepared, pose)
         return step
 
@@ -291,13 +319,15 @@ class SequenceRun:
 
 
 def run_sequence(odometry: Odometry, frames, total: int | None = None, progress: bool = True) -> SequenceRun:
-    """Feed ``(stamp_ns, xyz)`` frames through ``odometry`` with a tqdm bar; nothing is dropped silently."""
+    """Feed ``(stamp_ns, xyz)`` or ``(stamp_ns, xyz, point_times_ns)`` frames through ``odometry`` with a tqdm
+    bar; nothing is dropped silently."""
     from tqdm import tqdm
 
     stamps, poses, times, statuses, kept, rejected, paths, anchors = [], [], [], [], [], [], [], []
     bar = tqdm(frames, total=total, disable=not progress, unit="frame", desc="odometry")
-    for i, (stamp_ns, xyz) in enumerate(bar):
-        step = odometry.add(stamp_ns, xyz)
+    for i, frame in enumerate(bar):
+        stamp_ns, xyz = frame[0], frame[1]
+        step = odometry.add(stamp_ns, xyz, frame[2] if len(frame) > 2 else None)
         if step.T_world_frame is None:
             rejected.append((i, step.reason))
             continue

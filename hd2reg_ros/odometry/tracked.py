@@ -1,6 +1,7 @@
 """The ``tracked`` strategy: local-map tracking at sensor rate, the registrar (HD2Reg) as its global stage.
 
-``TrackedOdometry(registrar, config).add(stamp_ns, xyz) -> OdometryStep``, the same interface and statuses as the
+``TrackedOdometry(registrar, config).add(stamp_ns, xyz, point_times_ns=None) -> OdometryStep``, the same interface
+(a cloud with per-point times deskewed first, :mod:`.deskew`) and statuses as the
 ``every_frame`` :class:`~.odometry.Odometry`; ``OdometryStep.path`` says which path produced the pose:
 
 - ``track``: ICP of the frame against the local map (:mod:`.local_map`) from the motion model's prediction,
@@ -48,8 +49,10 @@ import numpy as np
 
 from ..config import Config
 from ..geometry.se3 import invert, rotation_angle_deg
+from ..registration.preprocess import CleanedCloud
 from ..registration.result import RegistrationResult
 from . import gate
+from .deskew import Deskew
 from .local_map import LocalMap, first_motion
 from .motion_model import MotionModel, deviation
 from .odometry import BRIDGED, INIT, LOST, OK, FrameTracker, OdometryStep, PreparedRegistrar
@@ -85,6 +88,7 @@ class TrackedOdometry(FrameTracker):
         self.bridge_sparse = bridge_sparse
         self.map = LocalMap(self.config)
         self.motion = MotionModel()
+        self.deskewer = Deskew()
         self._lock = threading.Lock()  # one registrar call at a time (tracking thread and the check worker)
         self._pool: ThreadPoolExecutor | None = None
         self._pending: tuple[Future, _Keyframe, _Keyframe] | None = None
@@ -102,6 +106,7 @@ class TrackedOdometry(FrameTracker):
         self._last_xyz: np.ndarray | None = None  # cleaned points of the last accepted frame
         self._last_target: _Keyframe | None = None  # that frame with features, once the global path needed them
         self._candidate: _Candidate | None = None
+        self._waiting = self._first_raw = None  # frames with times admitted before a velocity was known
         self._note = ""  # what a finished keyframe check did, told in the next step's reason
         self._rng = np.random.default_rng(self.config.registration.seed)
         self.counters = {"frames": 0, "tracked": 0, "tracking_rejected": 0, "registrar_calls": 0, "keyframes": 0,
@@ -119,8 +124,8 @@ class TrackedOdometry(FrameTracker):
 
     # -- the paths ------------------------------------------------------------------------------------------------
 
-    def _add(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
-        cloud = self._admit(stamp_ns, xyz, started=self._last is not None)
+    def _add(self, stamp_ns: int, xyz: np.ndarray, point_times_ns: np.ndarray | None) -> OdometryStep:
+        cloud = self._admit(stamp_ns, xyz, self._last is not None, point_times_ns)
         if isinstance(cloud, OdometryStep):
             return cloud
         too_few = cloud.n_points < self.config.preprocess.min_points
@@ -143,6 +148,9 @@ class TrackedOdometry(FrameTracker):
             why = "no motion known yet, frames too far apart for scan-to-scan GICP: the registrar measures it"
         elif not self.motion.known:
             T_rel, why = first_motion(self._last_xyz, cloud.xyz, self.config.registration.threads)
+            if not why and self._waiting is not None and self._first_raw is not None \
+                    and self._first_raw[0] == last_ns:
+                T_rel, cloud = self._first_motion_deskewed(T_rel, dt, cloud)
             if not why:
                 result = RegistrationResult(T_rel, success=True)
                 verdict = gate.judge(result, pred_rel, tol)  # no velocity yet: the absolute limits
@@ -183,6 +191,27 @@ class TrackedOdometry(FrameTracker):
             why = f"tracking rejected: {verdict.reason}"
         return self._register(stamp_ns, cloud.xyz, pred_rel, tol, dt, why)
 
+    def _first_motion_deskewed(self, T_rel: np.ndarray, dt: float, cloud: CleanedCloud) -> tuple[np.ndarray,
+                                                                                                   CleanedCloud]:
+        """The first motion of two sweeps with times: measured on them distorted alike, its velocity deskews both,
+        GICP measures it again, and the map and the first keyframe restart from the deskewed first frame, so that no
+        distorted sweep stays in the map the deskewed frames are tracked against. Returns the motion and the
+        deskewed current cloud (the distorted ones when GICP fails on the deskewed pair)."""
+        twist = self.motion.twist_of(T_rel, dt)
+        first = self._late(self._first_raw[1:], twist)
+        current = self._late(self._waiting, twist)
+        T_again, why = first_motion(first, current, self.config.registration.threads)
+        if why:
+            return T_rel, cloud
+        kf = self._kf
+        self._kf = _Keyframe(kf.stamp_ns, kf.T_world, first)
+        if self.config.odometry.keyframe_check == "async":
+            self._kf.pending = self._worker().submit(self._prepare_job, first)
+        self.map.reset(keep_threshold=True)
+        self.map.update(self.map.downsample(first)[0], kf.T_world)
+        self._last_xyz, self._first_raw = first, None
+        return T_again, replace(cloud, xyz=current)
+
     def _init(self, stamp_ns: int, xyz: np.ndarray) -> OdometryStep:
         # The features are computed beside (async) or when first needed: the first frame is answered at once and a
         # live node is ~0.7 s less behind the sensor when the registrar measures the first motion.
@@ -193,6 +222,8 @@ class TrackedOdometry(FrameTracker):
         self.map.update(frame, np.eye(4))
         self._last, self._last_pose, self._last_stamp = (stamp_ns, np.eye(4)), np.eye(4), stamp_ns
         self._last_xyz = xyz
+        # (stamp, points, times) of a first frame with times: deskewed once the first motion gives a velocity
+        self._first_raw = None if self._waiting is None else (stamp_ns, *self._waiting)
         return OdometryStep(stamp_ns, INIT, np.eye(4), np.eye(4))
 
     def _register(self, stamp_ns: int, xyz: np.ndarray, pred_rel: np.ndarray, tol, dt: float,
@@ -363,6 +394,9 @@ class TrackedOdometry(FrameTracker):
         old, T_world = self._kf, self._last[1]  # this frame's pose, moved if that check re-anchored
         new = _Keyframe(stamp_ns, T_world.copy(), xyz)
         self.counters["keyframes"] += 1
+        if c.keyframe_check == "off":  # no check (the key's documented third value): the frame just becomes it
+            self._kf = new
+            return
         if c.keyframe_check == "sync":
             self._apply_check(new, old, self._check(new, old))
             return

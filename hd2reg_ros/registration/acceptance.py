@@ -10,7 +10,11 @@ past the backend's own checks (too few points, coarse support, degeneracy) is ju
   ``structure_overlap`` (the same fraction over the source points on non-horizontal surfaces — walls, poles,
   trunks — whose normal, rotated into the target frame, has |n_z| < 0.7: the ground overlaps under almost any
   yaw, the structure does not), ``normal_agreement`` (fraction of overlapping points whose normal agrees with
-  the target's within 30 deg);
+  the target's within 30 deg), ``visible_structure_overlap`` (the structure overlap counted only over the source
+  structure points that the target's sensor could have seen: :func:`visibility`; a right pose of two scans that
+  share 30 % of their view has a low structure overlap but a high visible one, a wrong pose puts structure where the
+  target saw empty space) and ``free_space_violation`` (the fraction of those visible source points lying in front
+  of the target's first return in their direction, i.e. in space the target saw through);
 - the stages: ``coarse_inliers`` / ``coarse_inlier_ratio`` (RANSAC inliers, and per putative match),
   ``fine_inliers`` / ``fine_inlier_ratio`` (HD2Reg: local F^L matches within the gate after the final
   transform, and per local match; FPFH: ICP correspondences and ICP fitness), ``coarse_final_deg`` /
@@ -21,9 +25,12 @@ past the backend's own checks (too few points, coarse support, degeneracy) is ju
 :func:`accept` compares it with the thresholds of ``config.acceptance`` (per backend where the evidence differs)
 and returns '' or the reason, e.g. ``"acceptance: structure overlap 0.08 < 0.6"``. The thresholds were chosen by
 ``scripts/calibrate_acceptance.py`` on held-out correct and wrong results; docs/ACCEPTANCE.md holds the
-false-accept / false-reject rates they give. Shipped: structure overlap >= 0.6 and normal agreement >= 0.6 for
-both backends (the alignment's own geometry; the stage tests are there, off). A threshold of 0 switches its test
-off; evidence that a backend does not produce (NaN) is not tested.
+false-accept / false-reject rates they give. Shipped, for both backends: free-space violation <= 0.05, structure
+overlap >= 0.35 and normal agreement >= 0.6, and for FPFH overlap >= 0.4 (the alignment's own geometry; the stage
+tests are there, off). The free-space test carries the weight since the Livox-protocol pairs joined the
+calibration: a right pose of two scans that share a third of their view has a structure overlap near a third, so
+the old structure overlap >= 0.6 rejected it, while a wrong pose puts structure where the target saw through. A
+threshold of 0 switches its test off; evidence that a backend does not produce (NaN) is not tested.
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ from ..geometry.se3 import invert, rotation_angle_deg
 
 STRUCTURE_MAX_ABS_NZ = 0.7  # |n_z| below this (in the target frame): a non-horizontal surface
 NORMAL_AGREEMENT_COS = math.cos(math.radians(30.0))
+VISIBILITY_BIN_DEG = 1.0  # the target's range image: bins of this size in azimuth and elevation
+VISIBILITY_MAX_DILATION = 6  # a near voxel covers up to this many bins each side of its own
 
 _NAN = float("nan")
 
@@ -52,6 +61,9 @@ class Evidence:
     structure_points: int = 0
     structure_overlap: float = _NAN
     normal_agreement: float = _NAN
+    visible_structure_points: int = 0
+    visible_structure_overlap: float = _NAN
+    free_space_violation: float = _NAN
     coarse_inliers: int = 0
     coarse_inlier_ratio: float = _NAN
     fine_inliers: int = 0
@@ -83,15 +95,67 @@ class Alignment:
     structure_points: int
     structure_overlap: float
     normal_agreement: float
+    visible_structure_points: int = 0
+    visible_structure_overlap: float = _NAN
+    free_space_violation: float = _NAN
+
+
+def _bins(xyz: np.ndarray, bin_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(azimuth bin, elevation bin, range) of points seen from the origin, and the number of azimuth bins."""
+    r = np.linalg.norm(xyz, axis=1)
+    n_az = int(round(2.0 * np.pi / bin_rad))
+    az = np.floor((np.arctan2(xyz[:, 1], xyz[:, 0]) + np.pi) / bin_rad).astype(np.int64) % n_az
+    el = np.floor((np.arcsin(np.clip(xyz[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)) + 0.5 * np.pi)
+                  / bin_rad).astype(np.int64)
+    return az, el, r, n_az
+
+
+def visibility(target: np.ndarray, warped: np.ndarray, gate: float,
+               bin_deg: float = VISIBILITY_BIN_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """Which aligned source points the target's sensor could have seen, and which of them it saw through.
+
+    The target is a scan from its sensor at the origin: its first return per direction (a range image of
+    ``bin_deg`` bins, each voxel spread over the bins its ``gate / 2`` radius covers, at most
+    ``VISIBILITY_MAX_DILATION`` each side) bounds the space it saw as empty. A source point is *visible* when its
+    bin holds a return that is not nearer than the point by more than a tolerance (the gate plus the bin's width at
+    that range): otherwise it lies outside the target's view, behind what the target saw, or where the target had
+    no return. A visible point in front of the first return by more than the tolerance is a *violation*. Points
+    nearer the sensor than the range at which a voxel spans the dilation limit are never visible: there the range
+    image has holes between the voxels, where a farther return would stand in for the near surface.
+
+    target (M, 3), warped (N, 3): target frame, metres. Returns ((N,) visible, (N,) violation) bool masks.
+    """
+    bin_rad = np.radians(bin_deg)
+    n = len(warped)
+    if not len(target) or not n:
+        return np.zeros(n, bool), np.zeros(n, bool)
+    az, el, r, n_az = _bins(np.asarray(target, dtype=np.float64), bin_rad)
+    n_el = int(np.ceil(np.pi / bin_rad)) + 1
+    first = np.full(n_az * n_el, np.inf)
+    spread = np.minimum(np.ceil(0.5 * gate / np.maximum(r, 1e-9) / bin_rad), VISIBILITY_MAX_DILATION).astype(int)
+    for s in np.unique(spread):  # each voxel fills the (2s + 1)^2 bins around its own, one batch per s
+        pick = spread == s
+        d = np.arange(-s, s + 1)
+        e = el[pick][:, None] + np.repeat(d, len(d))[None]
+        a = (az[pick][:, None] + np.tile(d, len(d))[None]) % n_az
+        ok = (e >= 0) & (e < n_el)
+        np.minimum.at(first, (a * n_el + e)[ok], np.broadcast_to(r[pick][:, None], e.shape)[ok])
+    paz, pel, pr, _ = _bins(np.asarray(warped, dtype=np.float64), bin_rad)
+    seen = first[paz * n_el + np.clip(pel, 0, n_el - 1)]
+    tolerance = gate + pr * bin_rad
+    too_near = pr < 0.5 * gate / (VISIBILITY_MAX_DILATION * bin_rad)
+    visible = np.isfinite(seen) & (pr <= seen + tolerance) & ~too_near
+    return visible, visible & (pr < seen - tolerance)
 
 
 def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np.ndarray,
                        source_normals: np.ndarray | None, R: np.ndarray, workers: int = 1) -> Alignment:
     """Overlap figures of an alignment.
 
-    tree: cKDTree of the (M, 3) target points; warped: (N, 3) source points already in the target frame; gate [m];
-    target_normals (M, 3); source_normals (N, 3) in the source frame (None: structure and normal figures NaN);
-    R (3, 3) the rotation of the alignment (turns source normals into the target frame).
+    tree: cKDTree of the (M, 3) target points (a scan in its sensor frame: :func:`visibility` reads the sensor at
+    the origin); warped: (N, 3) source points already in the target frame; gate [m]; target_normals (M, 3);
+    source_normals (N, 3) in the source frame (None: structure, normal and visibility figures NaN); R (3, 3) the
+    rotation of the alignment (turns source normals into the target frame).
     """
     n = len(warped)
     dist, nn = tree.query(warped, distance_upper_bound=gate, workers=workers)
@@ -99,6 +163,7 @@ def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np
     overlap = float(inside.mean()) if n else 0.0
     rmse = float(np.sqrt(np.mean(dist[inside] ** 2))) if inside.any() else _NAN
     structure_points, structure_overlap, agreement = 0, _NAN, _NAN
+    visible_points, visible_overlap, violation = 0, _NAN, _NAN
     if source_normals is not None and n:
         rotated = np.asarray(source_normals) @ np.asarray(R).T
         structure = np.abs(rotated[:, 2]) < STRUCTURE_MAX_ABS_NZ
@@ -107,7 +172,14 @@ def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np
         if inside.any():
             cos = np.abs(np.einsum("ij,ij->i", rotated[inside], target_normals[nn[inside]]))
             agreement = float(np.mean(cos > NORMAL_AGREEMENT_COS))
-    return Alignment(inside, nn, dist, overlap, rmse, structure_points, structure_overlap, agreement)
+        visible, through = visibility(tree.data, warped, gate)
+        visible_structure = visible & structure
+        visible_points = int(visible_structure.sum())
+        if visible_points:
+            visible_overlap = float(inside[visible_structure].mean())
+            violation = float(through[visible_structure].mean())
+    return Alignment(inside, nn, dist, overlap, rmse, structure_points, structure_overlap, agreement,
+                     visible_points, visible_overlap, violation)
 
 
 def transform_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
@@ -120,6 +192,8 @@ def transform_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
 # (the geometry of the alignment first: it is what the calibration found to separate right from wrong poses).
 TESTS: tuple[tuple[str, str, str], ...] = (
     ("structure_overlap", "min", "structure overlap"),
+    ("visible_structure_overlap", "min", "visible structure overlap"),
+    ("free_space_violation", "max", "free-space violation"),
     ("normal_agreement", "min", "normal agreement"),
     ("overlap", "min", "overlap"),
     ("overlap_rmse", "max", "overlap RMSE"),

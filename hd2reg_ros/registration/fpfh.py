@@ -138,6 +138,9 @@ class FpfhRegistrar:
         return Evidence(backend=self.name, source_points=len(src), overlap=geo.overlap,
                         overlap_rmse=geo.overlap_rmse, structure_points=geo.structure_points,
                         structure_overlap=geo.structure_overlap, normal_agreement=geo.normal_agreement,
+                        visible_structure_points=geo.visible_structure_points,
+                        visible_structure_overlap=geo.visible_structure_overlap,
+                        free_space_violation=geo.free_space_violation,
                         coarse_inliers=len(coarse.correspondence_set), coarse_inlier_ratio=float(coarse.fitness),
                         fine_inliers=len(icp.correspondence_set), fine_inlier_ratio=float(icp.fitness),
                         coarse_final_deg=deg, coarse_final_m=m)

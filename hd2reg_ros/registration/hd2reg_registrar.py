@@ -11,15 +11,12 @@ from the guess and the better-supported of the two (overlap fraction, then RMSE)
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import open3d as o3d
-from scipy.spatial import cKDTree
 
 from ..config import Config
 from ..geometry.se3 import invert, rotation_angle_deg, transform_points
@@ -29,6 +26,7 @@ from .degeneracy import degeneracy_reason, point_to_plane_information
 from .global_match import descriptor_matches, global_ransac, sample_by_score
 from .local_match import fine_alignment, local_cell_matches
 from .result import RegistrationResult
+from .surface import Surface, gicp_align
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "hd2reg_lidar.pt"
 
@@ -43,7 +41,7 @@ class HD2RegFrame:
     pyramid: Any = None  # Pyramid of this cloud alone
     encoding: Any = None  # Encoding of this cloud alone
     timings_ms: dict = field(default_factory=dict)  # pyramid / encoder time spent in prepare
-    normals: np.ndarray | None = field(default=None, repr=False)  # filled on first use (degeneracy, acceptance)
+    surface: Surface | None = field(default=None, repr=False)  # normals, trees, GICP covariances (first use)
 
 
 def respread(s: np.ndarray) -> np.ndarray:
@@ -51,12 +49,6 @@ def respread(s: np.ndarray) -> np.ndarray:
     std = s.std()
     out = (s - s.mean()) / std * 0.37 + s.mean() if std > 0 else s.copy()
     return np.where(out < 0, 0.01, out)
-
-
-def _normals(points: np.ndarray, radius: float) -> np.ndarray:
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
-    return np.asarray(pcd.normals)
 
 
 class HD2RegRegistrar:
@@ -179,28 +171,34 @@ class HD2RegRegistrar:
                                                   f"({len(frame.points)} < {self.min_points})", timings_ms=timings)
         fs, ft, t_net = self.features(source, target)
         timings.update({k: timings.get(k, 0.0) + v for k, v in t_net.items()})
-        # Normals are cached on the frame: in odometry this source is the next pair's target.
+        # The surface is kept on the frame: in odometry this source is the next pair's target.
         t0 = time.perf_counter()
         for frame in (source, target):
-            if frame.normals is None:
-                frame.normals = _normals(frame.points, radius=3.0 * self.model_config.first_voxel)
+            if frame.surface is None:
+                frame.surface = self.surface(frame.points)
+            _ = frame.surface.normals  # built here so that the "normals" timing holds them
         timings["normals"] = (time.perf_counter() - t0) * 1e3
-        result = self.register_features(source.points, target.points, fs, ft, target_normals=target.normals,
-                                        initial_guess=initial_guess, source_normals=source.normals)
+        result = self.register_features(source.points, target.points, fs, ft, initial_guess=initial_guess,
+                                        source_surface=source.surface, target_surface=target.surface)
         result.timings_ms = {**timings, **result.timings_ms}
         return result
 
     # -- matching (no network) ------------------------------------------------------------------------------------
+    def surface(self, points: np.ndarray) -> Surface:
+        """The lazily built normals / trees / GICP covariances of voxelised points (``registration/surface.py``)."""
+        return Surface(points, normal_radius=3.0 * self.model_config.first_voxel,
+                       threads=self.config.registration.threads, gicp_neighbors=self.config.hd2reg.gicp_neighbors)
+
     def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict,
-                          target_normals: np.ndarray | None = None,
-                          initial_guess: np.ndarray | None = None,
-                          source_normals: np.ndarray | None = None) -> RegistrationResult:
+                          initial_guess: np.ndarray | None = None, source_surface: Surface | None = None,
+                          target_surface: Surface | None = None) -> RegistrationResult:
         """Global-to-local matching given per-point outputs.
 
         src (N, 3), tgt (M, 3) float64; fs/ft: dicts with f_low (·, C), f_high (·, C) unit descriptors and
-        s_low, s_high, overlap (·,) in [0, 1]; target_normals (M, 3) for the degeneracy check (estimated when
-        None); initial_guess (4, 4) T_target_source for the cross-check of the module docstring; source_normals
-        (N, 3) for the acceptance evidence (estimated when None). The result carries its acceptance evidence
+        s_low, s_high, overlap (·,) in [0, 1]; initial_guess (4, 4) T_target_source for the cross-check of the
+        module docstring; source_surface / target_surface: the clouds' :class:`Surface` (normals for the
+        degeneracy check and the acceptance evidence, trees, GICP covariances), built here when None (a prepared
+        frame keeps its own). The result carries its acceptance evidence
         (``registration/acceptance.py``) and fails with an ``"acceptance: ..."`` reason when a test fails.
         """
         c = self.config.hd2reg
@@ -245,13 +243,16 @@ class HD2RegRegistrar:
         counts.update(fine_matches=len(fine_pairs), fine_pairs_used=len(local.pairs),
                       fine_fallback=int(local.used_fallback))
 
-        tree = cKDTree(tgt)
+        source_surface = source_surface or self.surface(src)
+        target_surface = target_surface or self.surface(tgt)
+        tree = target_surface.tree
         if c.refine == "gicp":
             t0 = time.perf_counter()
-            T = self._gicp(src, tgt, T)
+            gate = 2.0 * self.model_config.first_voxel
+            T = gicp_align(source_surface, target_surface, T, gate)
             counts["from_initial_guess"] = 0
             if initial_guess is not None and self._departs(T, initial_guess):
-                T_prior = self._gicp(src, tgt, np.asarray(initial_guess, dtype=np.float64))
+                T_prior = gicp_align(source_surface, target_surface, initial_guess, gate)
                 if self._support(tree, src, T_prior) > self._support(tree, src, T):
                     T = T_prior
                     counts["from_initial_guess"] = 1
@@ -263,11 +264,8 @@ class HD2RegRegistrar:
         # well-constrained scene do not (test_matches_on_one_plane_of_a_constrained_scene_are_not_degenerate).
         t0 = time.perf_counter()
         warped = transform_points(T, src)
-        if target_normals is None:
-            target_normals = _normals(tgt, radius=3.0 * self.model_config.first_voxel)
-        if source_normals is None:
-            source_normals = _normals(src, radius=3.0 * self.model_config.first_voxel)
-        geo = alignment_evidence(tree, warped, self.overlap_gate, target_normals, source_normals, T[:3, :3],
+        target_normals = target_surface.normals
+        geo = alignment_evidence(tree, warped, self.overlap_gate, target_normals, source_surface.normals, T[:3, :3],
                                  self.workers)
         overlap, nn = geo.overlap_mask, geo.nn
         counts["overlap_points"] = int(overlap.sum())
@@ -275,6 +273,9 @@ class HD2RegRegistrar:
             else None
         evidence.overlap, evidence.overlap_rmse = geo.overlap, geo.overlap_rmse
         evidence.structure_points, evidence.structure_overlap = geo.structure_points, geo.structure_overlap
+        evidence.visible_structure_points = geo.visible_structure_points
+        evidence.visible_structure_overlap = geo.visible_structure_overlap
+        evidence.free_space_violation = geo.free_space_violation
         evidence.normal_agreement = geo.normal_agreement
         if len(fine_pairs):
             gap = np.linalg.norm(warped[fine_pairs[:, 0]] - tgt[fine_pairs[:, 1]], axis=1)
@@ -301,20 +302,10 @@ class HD2RegRegistrar:
         return bool(np.linalg.norm(delta[:3, 3]) > self.config.hd2reg.fine_gate
                     or rotation_angle_deg(delta[:3, :3]) > 1.0)
 
-    def _support(self, tree: cKDTree, src: np.ndarray, T: np.ndarray) -> tuple[float, float]:
+    def _support(self, tree, src: np.ndarray, T: np.ndarray) -> tuple[float, float]:
         """(fraction of source points within the overlap gate, -RMSE of those): larger is better supported."""
         dist, _ = tree.query(transform_points(T, src), distance_upper_bound=self.overlap_gate, workers=self.workers)
         inside = np.isfinite(dist)
         if not inside.any():
             return 0.0, float("-inf")
         return round(float(inside.mean()), 3), -float(np.sqrt(np.mean(dist[inside] ** 2)))
-
-    def _gicp(self, src: np.ndarray, tgt: np.ndarray, T0: np.ndarray) -> np.ndarray:
-        import small_gicp
-
-        voxel = self.model_config.first_voxel
-        threads = self.config.registration.threads or (os.cpu_count() or 1)
-        result = small_gicp.align(tgt, src, init_T_target_source=T0, registration_type="GICP",
-                                  downsampling_resolution=voxel, max_correspondence_distance=2.0 * voxel,
-                                  num_threads=threads)
-        return np.asarray(result.T_target_source) if result.converged else T0

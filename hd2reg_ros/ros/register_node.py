@@ -8,6 +8,11 @@ and disagreements). The ROS side spins a SingleThreadedExecutor (the MultiThread
 erratic on this stack, see docs). Every parameter is declared from the core schema (``hd2reg_ros.config``), named
 ``group.key``, so the YAML in ``config/`` is the same file the CLI reads.
 
+Per-point times: the decoder reads a cloud's time field (``t``, ``time``, ``timestamp``, ``time_stamp``,
+``offset_time``; :mod:`hd2reg_ros.data.pointcloud2` normalises it to ns relative to the header stamp) and the worker
+passes the times to the odometry, which deskews per ``preprocess.deskew`` (``deskew_*`` counters in the
+diagnostics; a field that cannot be read is counted as ``per-point times not read``). Pair mode ignores them.
+
 Input QoS, queueing and the offline guarantee:
 - No callback ever blocks the executor: it decodes the cloud (xyz float32, 12 B per point) and appends it to the
   work queue, so ``~/reset``, ``/diagnostics`` and parameter services answer while a backlog is processed.
@@ -140,6 +145,9 @@ class _Frame:
     frame_id: str
     xyz: np.ndarray
     received: float = field(default_factory=time.monotonic)  # arrival in the callback (monotonic clock)
+    # Per-point times in ns relative to the stamp (the decoder's time_ns; int32: the decoder reads at most 1 s),
+    # for the odometry's deskew; None when the cloud has no readable time field.
+    time_ns: np.ndarray | None = None
 
 
 def _compact(xyz: np.ndarray) -> np.ndarray:
@@ -152,8 +160,12 @@ def _xyz64(frame: _Frame) -> np.ndarray:
     return np.asarray(frame.xyz, dtype=np.float64)
 
 
+def _frame_nbytes(frame: _Frame) -> int:
+    return frame.xyz.nbytes + (0 if frame.time_ns is None else frame.time_ns.nbytes)
+
+
 def _job_nbytes(job) -> int:
-    return sum(f.xyz.nbytes for f in job) if isinstance(job, tuple) else job.xyz.nbytes
+    return sum(_frame_nbytes(f) for f in job) if isinstance(job, tuple) else _frame_nbytes(job)
 
 
 def _job_received(job) -> float:
@@ -437,7 +449,10 @@ class RegisterNode(Node):
             return None
         if cloud.n_nonfinite:
             self._count_reason("non-finite points dropped")
-        return _Frame(stamp_to_ns(msg.header.stamp), msg.header.frame_id, _compact(cloud.xyz), received)
+        if cloud.time_note:  # a time field that cannot be read: the odometry sees no times (deskew: on rejects)
+            self._count_reason(f"per-point times not read ({cloud.time_note})")
+        times = None if cloud.time_ns is None else cloud.time_ns.astype(np.int32)
+        return _Frame(stamp_to_ns(msg.header.stamp), msg.header.frame_id, _compact(cloud.xyz), received, times)
 
     def _on_cloud(self, msg: PointCloud2) -> None:
         frame = self._decode(msg)
@@ -485,6 +500,7 @@ class RegisterNode(Node):
                   **{k: str(v) for k, v in self.counters.items()},
                   "strategy": config.odometry.strategy, "last_path": self._last_path,
                   **{f"odometry_{k}": str(v) for k, v in getattr(self.odometry, "counters", {}).items()},
+                  **{f"deskew_{k}": str(v) for k, v in self.odometry.deskewer.counts.items()},
                   **{f"reject: {k}": str(v) for k, v in sorted(self.reject_reasons.items())},
                   **{f"sync_{k}": str(v) for k, v in self.sync.stats.as_dict().items()}}
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: registration", hardware_id="hd2reg_ros",
@@ -626,7 +642,7 @@ class RegisterNode(Node):
         # The odometry cleans the cloud (once) and, built with bridge_sparse=False, rejects a cloud with too few
         # usable points ("too few points (N)") instead of bridging it: the node only publishes poses that some
         # measurement supports.
-        step = self.odometry.add(frame.stamp_ns, _xyz64(frame))
+        step = self.odometry.add(frame.stamp_ns, _xyz64(frame), frame.time_ns)
         self._last_path = f"{step.status}/{step.path}" if step.path else step.status
         if step.status == REJECTED:
             self._reject(step.reason)

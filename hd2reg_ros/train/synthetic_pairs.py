@@ -10,6 +10,7 @@ import numpy as np
 from torch.utils.data import Sampler
 
 from ..data.synthetic.world import SyntheticWorld
+from ..eval.sensor_pairs import turn_transform
 from ..geometry.se3 import invert
 from ..model.losses import LossConfig
 from .augment import AugmentConfig
@@ -40,8 +41,11 @@ class SyntheticPairDataset(PairDatasetBase):
     that range (:func:`distance_pairs`), two scans (independent sensor noise), voxelises them and, if the voxel
     clouds have fewer than ``min_correspondences`` ground-truth correspondences within ``overlap_radius``,
     moves on to attempt a + 1 (at most ``max_attempts``; then the best attempt is returned with
-    ``meta['min_correspondences_met'] = False``). GT: ``T_tgt_src = inv(T_world_tgt) @ T_world_src``, exact
-    (the scans are instantaneous).
+    ``meta['min_correspondences_met'] = False``). With probability ``turned_fraction`` an attempt scans its source
+    from its pose turned about the vertical by a yaw uniform in +-``max_turn_deg`` and tilted (roll, pitch) within
+    +-``max_tilt_deg`` (the Livox protocol's hand-held viewpoint change, :mod:`hd2reg_ros.eval.sensor_pairs`: for a
+    narrow field of view a turned scan sees another part of the scene, which no rotation of the input can teach).
+    GT: ``T_tgt_src = inv(T_world_tgt) @ T_world_src``, exact (the scans are instantaneous).
 
     Built worlds and trajectories are cached per process (LRU of ``cache_worlds``): a scene costs about 0.1 s per
     300 m of road, a scan 30-100 ms. Use :class:`WorldBlockSampler` so consecutive items reuse the cache.
@@ -63,6 +67,8 @@ class SyntheticPairDataset(PairDatasetBase):
         max_attempts: bound on the replacement attempts.
         cache_worlds: worlds kept per process.
         pair_seed: mixed into every pair draw, to get another set of pairs from the same worlds.
+        turned_fraction: probability that an attempt turns its source (0 = pairs along the drive only).
+        max_turn_deg, max_tilt_deg: the turn's yaw and tilt bounds.
     """
 
     def __init__(self, seeds: Sequence[int], styles: Sequence[str] = ("urban", "suburban", "road"),
@@ -72,7 +78,8 @@ class SyntheticPairDataset(PairDatasetBase):
                  augment: AugmentConfig | None = None, max_points: int | None = None,
                  min_correspondences: int = 0, overlap_radius: float | None = None,
                  flat_ground_fraction: float = 0.25, max_attempts: int = 8, cache_worlds: int = 4,
-                 pair_seed: int = 0) -> None:
+                 pair_seed: int = 0, turned_fraction: float = 0.0, max_turn_deg: float = 60.0,
+                 max_tilt_deg: float = 10.0) -> None:
         if not seeds or not styles or not sensors or not distance_ranges:
             raise ValueError("seeds, styles, sensors and distance_ranges must be non-empty")
         if pairs_per_world < 1 or frames_per_world < 2 or max_attempts < 1:
@@ -95,6 +102,11 @@ class SyntheticPairDataset(PairDatasetBase):
         self.flat_ground_fraction = float(flat_ground_fraction)
         self.max_attempts = int(max_attempts)
         self.pair_seed = int(pair_seed)
+        if not 0.0 <= turned_fraction <= 1.0 or max_turn_deg < 0.0 or max_tilt_deg < 0.0:
+            raise ValueError("need 0 <= turned_fraction <= 1 and non-negative turn bounds")
+        self.turned_fraction = float(turned_fraction)
+        self.max_turn_deg = float(max_turn_deg)
+        self.max_tilt_deg = float(max_tilt_deg)
         self._worlds = ProcessLRU(cache_worlds)
 
     def __len__(self) -> int:
@@ -138,15 +150,22 @@ class SyntheticPairDataset(PairDatasetBase):
             if not pairs:
                 return None
             i, j = pairs[0]
-            src_raw, _ = world.scan(poses[i], rng)
+            # With turns on, drawn on every attempt (used or not), so a turn does not shift the other draws; with
+            # them off, nothing is drawn and the pairs are those of a dataset without the option.
+            turned, T_world_src = False, poses[i]
+            if self.turned_fraction > 0.0:
+                turned = bool(rng.random() < self.turned_fraction)
+                turn = turn_transform(rng, self.max_turn_deg, self.max_tilt_deg)
+                T_world_src = poses[i] @ turn if turned else poses[i]
+            src_raw, _ = world.scan(T_world_src, rng)
             tgt_raw, _ = world.scan(poses[j], rng)
             src = voxelise(src_raw, self.voxel, self.max_points, rng)
             tgt = voxelise(tgt_raw, self.voxel, self.max_points, rng)
-            T = invert(poses[j]) @ poses[i]
+            T = invert(poses[j]) @ T_world_src
             meta = {"source": "synthetic", "index": index, "seed": seed, "pair_seed": self.pair_seed,
                     "pair": k, "style": spec.style, "sensor": spec.sensor, "flat_ground": spec.flat_ground,
                     "frames": [i, j], "distance": float(np.linalg.norm(T[:3, 3])),
-                    "distance_range": [lo, hi], "voxel": self.voxel}
+                    "distance_range": [lo, hi], "voxel": self.voxel, "turned": bool(turned)}
             return src, tgt, T, meta
 
         src, tgt, T, meta = self._best_of(attempt)

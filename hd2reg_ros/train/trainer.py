@@ -3,6 +3,10 @@
 One step = one pair (batch size 1, as in the reference). Pyramids are built in DataLoader workers by
 ``PairCollator`` so the two cores overlap data preparation and back-propagation. The sample order is a seeded
 permutation per epoch, so a resumed run continues exactly where the interrupted one stopped.
+
+Under ``torchrun`` the same command trains data-parallel (:mod:`.distributed`): an optimiser step takes one pair
+per rank, ``step`` still counts pairs (it advances by the world size W per optimiser step), the learning rate is
+scaled by W, and only rank 0 validates and writes checkpoints, logs and the progress bar.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from ..model.device import resolve_device
 from ..model.hd2reg import HD2RegNet, parameter_count
 from ..model.losses import HD2RegLoss, LossConfig
 from ..model.pyramid import calibrate_neighbor_limits
+from . import distributed as ddp
 from .augment import AugmentConfig
 from .collate import PairCollator
 from .kitti_pairs import KittiPairDataset
@@ -67,7 +72,8 @@ def build_datasets(config: TrainConfig, loss: LossConfig) -> tuple[Dataset, Data
         ranges = [tuple(r) for r in d.distance_ranges]
         kw = dict(styles=list(d.styles), sensors=list(d.sensors), distance_ranges=ranges,
                   pairs_per_world=d.pairs_per_world, min_correspondences=d.min_correspondences,
-                  overlap_radius=loss.overlap_radius, **common)
+                  overlap_radius=loss.overlap_radius, turned_fraction=d.turned_fraction,
+                  max_turn_deg=d.max_turn_deg, max_tilt_deg=d.max_tilt_deg, **common)
         train = SyntheticPairDataset(seeds=list(d.train_seeds), augment=augment, **kw)
         val = SyntheticPairDataset(seeds=list(d.val_seeds), augment=None, **kw)
     elif d.source == "kitti":
@@ -96,12 +102,16 @@ def epoch_order(dataset: Dataset, seed: int, epoch: int) -> np.ndarray:
 
 
 class EpochSampler(Sampler[int]):
-    """Steps ``start..steps`` of an epoch's order (repeated when an epoch has more steps than items): resume
-    continues exactly where an interrupted run stopped."""
+    """Steps ``start..steps`` of an epoch's order (repeated when an epoch has more steps than items), or under
+    DDP this rank's share of them (:func:`.distributed.rank_items`, the last group padded): resume continues
+    exactly where an interrupted run stopped."""
 
-    def __init__(self, order: np.ndarray, start: int, steps: int):
-        reps = math.ceil(steps / len(order)) if len(order) else 0
-        self.items = np.tile(order, max(reps, 1))[start:steps] if len(order) else np.zeros(0, dtype=np.int64)
+    def __init__(self, order: np.ndarray, start: int, steps: int, ctx: ddp.DistContext = ddp.DistContext()):
+        if len(order):
+            reps = math.ceil(ddp.padded_end(start, steps, ctx.world_size) / len(order))
+            self.items = ddp.rank_items(np.tile(order, max(reps, 1)), start, steps, ctx)
+        else:
+            self.items = np.zeros(0, dtype=np.int64)
 
     def __iter__(self):
         return iter(int(i) for i in self.items)
@@ -117,8 +127,9 @@ class Trainer:
         self.config = config
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.device = resolve_device(device)
-        self.progress = progress
+        self.dist = ddp.context_from_env()  # world size 1 unless started by torchrun
+        self.device = ddp.rank_device(resolve_device(device), self.dist)
+        self.progress = progress and self.dist.is_main
         if config.optim.threads:
             torch.set_num_threads(config.optim.threads)
         torch.manual_seed(config.optim.seed)
@@ -130,6 +141,11 @@ class Trainer:
         self.last_val_inlier_ratio: float | None = None
         self.best_rr = -1.0
         self.history: list[dict] = []
+
+    @property
+    def is_main(self) -> bool:
+        """Whether this process reports (rank 0, or the only process)."""
+        return self.dist.is_main
 
     # -- set-up -------------------------------------------------------------------------------------------------
     def _calibrate(self) -> ModelConfig:
@@ -153,8 +169,12 @@ class Trainer:
             limits = self.model_config.neighbor_limits or init["model_config"]["neighbor_limits"]
             self.model_config = self.model_config.model_copy(update={"neighbor_limits": list(limits)})
         else:
-            self.model_config = self._calibrate()
-        self.model = HD2RegNet(self.model_config).to(self.device)
+            # Rank 0 calibrates (it reads a dozen pairs), the others take its limits.
+            self.model_config = ddp.broadcast_object(self._calibrate() if self.is_main else None, self.dist)
+        # The kernel points' optimisation (seconds on 2 cores) only where nothing overwrites them: a loaded state
+        # dict holds them, and DDP gives ranks > 0 rank 0's buffers when it wraps the model.
+        fresh = state is None and init is None and self.is_main
+        self.model = HD2RegNet(self.model_config, kernel_points=fresh).to(self.device)
         if init is not None:
             try:
                 self.model.load_state_dict(init["state_dict"])
@@ -162,11 +182,12 @@ class Trainer:
                 raise ValueError(f"optim.init_from {self.config.optim.init_from} does not fit the recipe's "
                                  f"model: {exc}") from None
         self.loss = HD2RegLoss(self.loss_config)
-        o = self.config.optim
-        self.optimizer = torch.optim.SGD(self.model.parameters(), lr=o.lr, momentum=o.momentum,
+        o, world = self.config.optim, self.dist.world_size
+        # optim.lr is per pair; an optimiser step averages W pairs' gradients, so it takes W times the rate.
+        self.optimizer = torch.optim.SGD(self.model.parameters(), lr=o.lr * world, momentum=o.momentum,
                                          weight_decay=o.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=o.lr_decay)
-        self.generator = torch.Generator().manual_seed(o.seed)
+        self.generator = torch.Generator().manual_seed(ddp.rank_seed(o.seed, self.dist.rank))
         if state is not None:
             self.model.load_state_dict(state["state_dict"])
             self.optimizer.load_state_dict(state["optimizer"])
@@ -177,25 +198,51 @@ class Trainer:
             self.last_val_inlier_ratio = extra.get("last_val_inlier_ratio", extra.get("last_val_recall"))
             self.best_rr = float(extra.get("best_rr", -1.0))
             self.history = list(extra.get("history", []))
-            if "generator" in extra:
-                self.generator.set_state(extra["generator"])
+            self._rescale_lr(world / int(extra.get("world_size", 1)))
+            generators = extra.get("generators") or ([extra["generator"]] if "generator" in extra else [])
+            if len(generators) == world:
+                self.generator.set_state(generators[self.dist.rank])
+            elif generators and self.dist.is_main:
+                # Another world size: the pair order continues exactly, rank 0 keeps its stream, the other
+                # ranks' correspondence draws start afresh.
+                self.generator.set_state(generators[0])
+        self.net = ddp.wrap_model(self.model, self.dist, self.device)
         m = self.model_config
         self.collator = PairCollator(m.num_layers, m.first_voxel, m.conv_radius, m.neighbor_limits,
                                      self.loss_config.overlap_radius)
 
-    def _save(self, name: str, metrics: dict | None = None) -> Path:
+    def _rescale_lr(self, factor: float) -> None:
+        """Resuming at another world size: the optimiser's rate is per W pairs (see ``_build``)."""
+        if factor == 1.0:
+            return
+        for group in self.optimizer.param_groups:
+            group["initial_lr"] = group.get("initial_lr", group["lr"]) * factor
+            group["lr"] *= factor
+        self.scheduler.base_lrs = [lr * factor for lr in self.scheduler.base_lrs]
+
+    def _pair_lr(self) -> float:
+        """The learning rate per pair (what optim.lr sets), whatever the world size."""
+        return self.optimizer.param_groups[0]["lr"] / self.dist.world_size
+
+    def _save(self, name: str, metrics: dict | None = None) -> Path | None:
+        """Write a checkpoint from rank 0; every rank must call it (the ranks' generator states are gathered)."""
+        generators = ddp.gather_objects(self.generator.get_state(), self.dist)
+        if not self.is_main:
+            return None
         return save_checkpoint(
             self.out / name, self.model, self.model_config, optimizer=self.optimizer, scheduler=self.scheduler,
             step=self.step, epoch=self.epoch, metrics=metrics or (self.history[-1] if self.history else {}),
             train_config=self.config.model_dump(),
             extra={"last_val_inlier_ratio": self.last_val_inlier_ratio, "best_rr": self.best_rr,
-                   "history": self.history, "generator": self.generator.get_state()})
+                   "history": self.history, "generator": generators[0], "generators": generators,
+                   "world_size": self.dist.world_size})
 
     def _loader(self, start: int, steps: int) -> DataLoader:
         d = self.config.data
         if hasattr(self.train_set, "set_epoch"):
             self.train_set.set_epoch(self.epoch)  # fresh augmentation each epoch (workers are re-created)
-        sampler = EpochSampler(epoch_order(self.train_set, self.config.optim.seed, self.epoch), start, steps)
+        sampler = EpochSampler(epoch_order(self.train_set, self.config.optim.seed, self.epoch), start, steps,
+                               self.dist)
         return DataLoader(self.train_set, batch_size=1, sampler=sampler, collate_fn=self.collator,
                           num_workers=d.num_workers, persistent_workers=False,
                           prefetch_factor=2 if d.num_workers else None)
@@ -207,32 +254,62 @@ class Trainer:
         return validate(self.model, batches, self.device, inlier_threshold=2 * voxel,
                         ransac_distance=2 * voxel, seed=self.config.optim.seed)
 
-    def train_step(self, batch, detector_weight: float) -> dict[str, float] | None:
-        """One SGD step; returns the loss terms, or None when the step was skipped (non-finite gradient)."""
+    def train_step(self, batch, detector_weight: float, real: bool = True) -> dict[str, float] | None:
+        """One SGD step; returns the loss terms, or None when the step was skipped (non-finite loss or gradient).
+
+        Under DDP every rank calls this once per optimiser step and the returned terms are the means over the
+        ranks' pairs; ``real=False`` marks a padding pair (see :mod:`.distributed`): it joins the gradient
+        all-reduce with zero weight and is left out of the means. Skipping is decided alike on every rank.
+        """
         batch = batch.to(self.device)
-        out = self.model(batch.pyramid, detach_detectors=self.config.loss.detach_detectors)
+        out = self.net(batch.pyramid, detach_detectors=self.config.loss.detach_detectors)
         terms = self.loss(batch.src, batch.tgt, batch.T_tgt_src, out, detector_weight=detector_weight,
                           generator=self.generator, correspondences=batch.correspondences)
         self.optimizer.zero_grad(set_to_none=True)
-        total = terms["total"]
-        if not torch.isfinite(total):
+        keys = [k for k in (*LOSS_KEYS, "recall_high") if k in terms]
+        values = torch.stack([terms[k].detach().to(torch.float64) for k in keys])
+        # [sum of the terms over real pairs, number of real pairs]: one small all-reduce that also tells every
+        # rank whether any rank's loss is non-finite.
+        summed = ddp.all_reduce_sum(torch.cat([values if real else torch.zeros_like(values),
+                                               values.new_tensor([float(real)])]), self.dist)
+        if not torch.isfinite(summed[keys.index("total")]):
             return None
-        total.backward()
+        total = terms["total"] if real else terms["total"] * 0.0
+        total.backward()  # DDP averages the gradients over the ranks here
         grads = [p.grad for p in self.model.parameters() if p.grad is not None]
         if any(not torch.isfinite(g).all() for g in grads):  # the reference's NaN guard: skip, do not step
             self.optimizer.zero_grad(set_to_none=True)
             return None
         self.optimizer.step()
-        return {k: float(terms[k].detach()) for k in LOSS_KEYS if k in terms} | {
-            "recall_high": float(terms["recall_high"]) if "recall_high" in terms else float("nan")}
+        means = (summed[:-1] / summed[-1]).tolist()
+        return dict(zip(keys, means)) | ({} if "recall_high" in terms else {"recall_high": float("nan")})
 
     def run(self, max_steps: int | None = None, resume: bool = False) -> dict:
+        """Train to ``max_steps`` pairs (default and cap: ``optim.max_steps``), from ``last.pt`` if ``resume``.
+
+        Returns the last validation's metrics (on every rank under DDP)."""
+        with ddp.process_group(self.dist, self.device):
+            metrics = self._run(max_steps, resume)
+            ddp.barrier(self.dist)  # no rank leaves the group before rank 0 has written its last checkpoint
+            return metrics
+
+    def _run(self, max_steps: int | None, resume: bool) -> dict:
         self._build(resume)
-        o = self.config.optim
+        o, world = self.config.optim, self.dist.world_size
         target = min(max_steps, o.max_steps) if max_steps else o.max_steps
-        log = open(self.out / "train_log.jsonl", "a", encoding="utf-8")
-        print(f"model: {parameter_count(self.model):,} parameters, neighbour limits "
-              f"{self.model_config.neighbor_limits}, device {self.device}; steps {self.step} -> {target}")
+        log = open(self.out / "train_log.jsonl", "a", encoding="utf-8") if self.is_main else None
+
+        def write(record: dict) -> None:
+            if log is not None:
+                log.write(dumps_strict(record) + "\n")
+                log.flush()
+
+        if self.is_main:
+            parallel = f", {world} processes ({ddp.backend_for(self.device)}), {world} pairs per optimiser step" \
+                if self.dist.enabled else ""
+            print(f"model: {parameter_count(self.model):,} parameters, neighbour limits "
+                  f"{self.model_config.neighbor_limits}, device {self.device}{parallel}; steps {self.step} -> "
+                  f"{target}")
         bar = tqdm(total=target, initial=self.step, disable=not self.progress, unit="step", desc="train")
         skipped = 0
         try:
@@ -241,29 +318,36 @@ class Trainer:
                 steps_this_epoch = min(o.epoch_steps, start + (target - self.step))
                 w = detector_weight(self.config.loss, self.epoch, self.last_val_inlier_ratio)
                 t0 = time.perf_counter()
-                for batch in self._loader(start, steps_this_epoch):
-                    terms = self.train_step(batch, w)
-                    self.step += 1
-                    bar.update(1)
+                for g, batch in enumerate(self._loader(start, steps_this_epoch)):
+                    # Optimiser step g takes pairs start + gW .. start + gW + W - 1 (short at the epoch's end).
+                    pairs = min(world, steps_this_epoch - start - g * world)
+                    terms = self.train_step(batch, w, real=self.dist.rank < pairs)
+                    previous, self.step = self.step, self.step + pairs
+                    bar.update(pairs)
                     if terms is None:
-                        skipped += 1
+                        skipped += pairs
                     else:
                         bar.set_postfix({SHORT[k]: f"{v:.3f}" for k, v in terms.items() if k in SHORT})
-                        log.write(dumps_strict({"step": self.step, "epoch": self.epoch, "w_det": w, **terms,
-                                              "sec": round(time.perf_counter() - t0, 3)}) + "\n")
-                        log.flush()
+                        write({"step": self.step, "epoch": self.epoch, "w_det": w, **terms,
+                               **({"pairs": pairs} if self.dist.enabled else {}),
+                               "sec": round(time.perf_counter() - t0, 3)})
                     t0 = time.perf_counter()
-                    if self.step % o.checkpoint_every == 0:
+                    if self.step // o.checkpoint_every > previous // o.checkpoint_every:
                         self._save("last.pt")
                 if self.step % o.epoch_steps == 0 or self.step >= target:
-                    metrics = {"step": self.step, "epoch": self.epoch, "skipped_steps": skipped,
-                               "lr": self.optimizer.param_groups[0]["lr"], **self.validate()}
+                    # Rank 0 validates (the numbers of a single-process run: one RNG over the pairs in order);
+                    # the others wait for its metrics, which the inlier-ratio detector policy reads.
+                    metrics = None
+                    if self.is_main:
+                        metrics = {"step": self.step, "epoch": self.epoch, "skipped_steps": skipped,
+                                   "lr": self._pair_lr(), **self.validate()}
+                    metrics = ddp.broadcast_object(metrics, self.dist)
                     self.history.append(metrics)
                     self.last_val_inlier_ratio = metrics.get("inlier_ratio")
-                    log.write(dumps_strict({"validation": metrics}) + "\n")
-                    log.flush()
-                    tqdm.write(f"validation @ {self.step}: " + ", ".join(
-                        f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float)))
+                    write({"validation": metrics})
+                    if self.is_main:
+                        tqdm.write(f"validation @ {self.step}: " + ", ".join(
+                            f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float)))
                     if self.step % o.epoch_steps == 0:
                         self.epoch += 1
                         self.scheduler.step()
@@ -273,5 +357,6 @@ class Trainer:
                     self._save("last.pt", metrics)
         finally:
             bar.close()
-            log.close()
+            if log is not None:
+                log.close()
         return self.history[-1] if self.history else {}

@@ -195,3 +195,45 @@ def test_cdr_header_stamp_matches_decoded_header(tmp_path, rng, storage):
         bag.cdr_header_stamp_ns(raw[0][1][:8])
     with pytest.raises(ValueError, match="encapsulation 0x0003"):
         bag.cdr_header_stamp_ns(b"\x00\x03" + raw[0][1][2:])
+
+
+def test_per_point_times_round_trip_as_the_t_field(tmp_path, rng):
+    clouds = make_clouds(rng, 3)
+    timed = [(s, xyz, i, rng.integers(0, 100_000_000, len(xyz))) for s, xyz, i in clouds]
+    timed[1] = (*timed[1][:3], None)  # a cloud without times in between
+    path = bag.write_bag(tmp_path / "b", iter(timed))
+    frames = list(bag.read_clouds(path))
+    for (_, xyz, _, times), frame in zip(timed, frames, strict=True):
+        if times is None:
+            assert frame.time_ns is None and frame.time_note == ""
+            continue
+        finite = np.isfinite(xyz).all(axis=1)
+        np.testing.assert_array_equal(frame.time_ns, times[finite])
+
+
+def test_a_distorted_synthetic_sequence_keeps_its_times_through_the_bag_and_the_odometry(tmp_path):
+    """synth --motion-distortion -> KITTI point_times/ -> hd2reg bag (field t) -> odometry over the bag, deskewed."""
+    import json
+
+    from hd2reg_ros.cli import main
+    from hd2reg_ros.data.kitti import KittiSequence
+    from hd2reg_ros.data.sequence_source import open_sequence
+
+    assert main(["synth", str(tmp_path / "k"), "--frames", "4", "--seed", "3", "--sensor", "vlp16",
+                 "--motion-distortion", "--speed", "15", "--quiet"]) == 0
+    seq_dir = tmp_path / "k" / "sequences" / "00"
+    assert main(["bag", str(seq_dir), str(tmp_path / "bag")]) == 0
+    seq = KittiSequence(seq_dir)
+    frames = list(open_sequence(tmp_path / "bag").timed_frames())
+    assert len(frames) == 4
+    for i, (stamp, xyz, times) in enumerate(frames):
+        assert stamp == seq.times_ns[i]
+        np.testing.assert_array_equal(times, seq.point_times_ns(i))
+        np.testing.assert_array_equal(xyz, seq.scan(i)[0])
+    (tmp_path / "c.yaml").write_text("odometry: {keyframe_check: 'off'}\n")  # no registrar: a fast test
+    assert main(["odometry", str(tmp_path / "bag"), "--out", str(tmp_path / "o"), "--deskew", "on",
+                 "--config", str(tmp_path / "c.yaml"), "--quiet"]) == 0
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["deskew"] == {"mode": "on", "deskewed": 2, "without_times": 0, "no_velocity": 2,
+                                 "late_deskewed": 2, "rejected": 0}
+    assert metrics["status_counts"] == {"init": 1, "ok": 3}

@@ -138,3 +138,23 @@ def test_bin_columns_positive_xyz_only(tmp_path: Path, rng: np.random.Generator)
     xyz3.tofile(tmp_path / "positive.bin")
     xyz, intensity = read_bin(tmp_path / "positive.bin")
     assert intensity is None and np.array_equal(xyz, xyz3)
+
+
+def test_point_times_beside_the_scans(tmp_path, rng):
+    scans = [(rng.normal(size=(30 + k, 3)), None, rng.integers(0, 100_000_000, 30 + k)) for k in range(3)]
+    seq_dir = write_kitti_sequence(tmp_path, "00", iter(scans), np.tile(np.eye(4), (3, 1, 1)))
+    seq = KittiSequence(seq_dir)
+    assert seq.has_point_times and len(seq) == 3
+    for i, (_, _, times) in enumerate(scans):
+        assert seq.point_times_ns(i).dtype == np.int64
+        np.testing.assert_array_equal(seq.point_times_ns(i), times)
+    # Rewritten without times: the old ones go (they belong to other scans), the folder too.
+    write_kitti_sequence(tmp_path, "00", ((xyz, None) for xyz, _, _ in scans), np.tile(np.eye(4), (3, 1, 1)))
+    seq = KittiSequence(seq_dir)
+    assert not seq.has_point_times and seq.point_times_ns(0) is None
+    with pytest.raises(ValueError, match="point times for"):
+        write_kitti_sequence(tmp_path, "01", [(scans[0][0], None, scans[0][2][:-1])], np.eye(4)[None])
+    (seq_dir / "point_times").mkdir()
+    (seq_dir / "point_times" / "000000.bin").write_bytes(b"\x00" * 7)
+    with pytest.raises(ValueError, match="whole number"):
+        KittiSequence(seq_dir).point_times_ns(0)

@@ -251,7 +251,7 @@ def test_intensity_and_time_name_priority():
     point = {"x": 1.0, "y": 2.0, "z": 3.0, "i": 0.5, "reflectivity": 9, "offset_time": 77, "timestamp": 1.7e9}
     dec = decode_pointcloud2(pack_cloud([point], fields, 32, 1), fields, 32, 32, 1, 1)
     assert dec.intensity[0] == 9.0  # reflectivity before i
-    assert dec.time[0] == 1.7e9  # timestamp before offset_time
+    assert dec.time[0] == 1.7e9 and dec.time_field == "timestamp"  # timestamp before offset_time
     only_i = fields[:4]
     dec = decode_pointcloud2(pack_cloud([point], only_i, 16, 1), only_i, 16, 16, 1, 1)
     assert dec.intensity[0] == 0.5 and dec.time is None
@@ -318,3 +318,80 @@ def test_through_rosbags_cdr(rng):
     keep[5] = False
     np.testing.assert_array_equal(dec.xyz, f32(xyz[keep]))
     np.testing.assert_array_equal(dec.intensity, intensity[keep])
+
+
+# --- per-point times: every driver's form, normalised to int64 ns relative to the header stamp -----------------
+
+STAMP_NS = 1_700_000_000_250_000_000  # an epoch stamp (s, ns) with a fraction
+OFFSETS_NS = np.array([0, 1_234_567, 50_000_000, 99_999_999], dtype=np.int64)  # a 0.1 s sweep
+
+
+def _timed_cloud(name, datatype, values):
+    fields = [PointField("x", 0, pc2.FLOAT32), PointField("y", 4, pc2.FLOAT32), PointField("z", 8, pc2.FLOAT32),
+              PointField(name, 16, datatype)]
+    points = [{"x": float(k + 1), "y": 0.0, "z": 0.0, name: v} for k, v in enumerate(values)]
+    return pack_cloud(points, fields, 24, len(points)), fields
+
+
+@pytest.mark.parametrize("name, datatype, values, atol_ns", [
+    ("t", pc2.UINT32, [int(v) for v in OFFSETS_NS], 0),  # Ouster: uint32 ns since the stamp
+    ("offset_time", pc2.UINT32, [int(v) for v in OFFSETS_NS], 0),  # Livox ros driver: uint32 ns
+    ("time", pc2.FLOAT32, [float(np.float32(v * 1e-9)) for v in OFFSETS_NS], 5),  # Velodyne: float32 s relative
+    ("timestamp", pc2.FLOAT64, [STAMP_NS * 1e-9 + v * 1e-9 for v in OFFSETS_NS], 500),  # Hesai: float64 abs s
+    ("time_stamp", pc2.FLOAT64, [STAMP_NS * 1e-9 + v * 1e-9 for v in OFFSETS_NS], 500),  # Robosense-style
+    ("timestamp", pc2.FLOAT64, [float(STAMP_NS + v) for v in OFFSETS_NS], 512),  # livox_ros_driver2: abs ns
+    ("t", pc2.FLOAT64, [float(v) for v in OFFSETS_NS], 0),  # float ns relative
+    ("t", pc2.FLOAT32, [float(np.float32(v * 1e-9)) for v in OFFSETS_NS], 5),
+])
+def test_time_fields_are_normalised_to_ns_after_the_stamp(name, datatype, values, atol_ns):
+    data, fields = _timed_cloud(name, datatype, values)
+    dec = decode_pointcloud2(data, fields, 24, 24 * 4, 4, 1, stamp_ns=STAMP_NS)
+    assert dec.time_field == name and dec.time_note == "" and dec.time_ns.dtype == np.int64
+    np.testing.assert_allclose(dec.time_ns, OFFSETS_NS, rtol=0, atol=atol_ns)
+    np.testing.assert_allclose(dec.time, values)  # the raw values stay as stored
+
+
+def test_absolute_times_need_the_stamp_and_implausible_ones_are_not_read():
+    absolute = [STAMP_NS * 1e-9 + v * 1e-9 for v in OFFSETS_NS]
+    data, fields = _timed_cloud("timestamp", pc2.FLOAT64, absolute)
+    dec = decode_pointcloud2(data, fields, 24, 96, 4, 1)  # no stamp: absolute seconds cannot be placed
+    assert dec.time_ns is None and "neither relative" in dec.time_note
+    far = decode_pointcloud2(data, fields, 24, 96, 4, 1, stamp_ns=STAMP_NS + 5_000_000_000)  # 5 s off
+    assert far.time_ns is None and "within 1 s of the header stamp" in far.time_note
+    data, fields = _timed_cloud("t", pc2.UINT32, [0, 10, 2_000_000_000, 5])  # a 2 s "sweep"
+    spread = decode_pointcloud2(data, fields, 24, 96, 4, 1)
+    assert spread.time_ns is None and "span 2.000 s" in spread.time_note
+    data, fields = _timed_cloud("time", pc2.FLOAT32, [0.0, math.nan, 0.01, 0.02])
+    nan = decode_pointcloud2(data, fields, 24, 96, 4, 1)
+    assert nan.time_ns is None and "non-finite" in nan.time_note
+    # negative relative seconds (a driver stamping the sweep's end) are times before the stamp
+    data, fields = _timed_cloud("time", pc2.FLOAT32, [-0.1, -0.05, 0.0, -0.025])
+    end = decode_pointcloud2(data, fields, 24, 96, 4, 1)
+    np.testing.assert_allclose(end.time_ns, [-100_000_000, -50_000_000, 0, -25_000_000], atol=5)
+
+
+def test_decode_msg_reads_absolute_times_with_the_header_stamp():
+    data, fields = _timed_cloud("timestamp", pc2.FLOAT64, [STAMP_NS * 1e-9 + v * 1e-9 for v in OFFSETS_NS])
+    msg = Msg(data, fields, 24, 96, 4, 1)
+    msg.header = type("H", (), {"stamp": type("S", (), {"sec": STAMP_NS // 10**9,
+                                                        "nanosec": STAMP_NS % 10**9})()})()
+    np.testing.assert_allclose(decode_msg(msg).time_ns, OFFSETS_NS, atol=500)
+
+
+def test_encoded_times_are_an_ouster_t_field(rng):
+    xyz = rng.normal(size=(50, 3))
+    times = rng.integers(0, 100_000_000, 50)
+    enc = encode_pointcloud2(xyz, rng.random(50), times)
+    assert [(f.name, f.offset, f.datatype) for f in enc.fields][-1] == ("t", 16, pc2.UINT32)
+    assert enc.point_step == 20 and len(enc.data) == 20 * 50
+    dec = decode_msg(enc)
+    np.testing.assert_array_equal(dec.time_ns, times)
+    assert dec.time_field == "t"
+    nan_row = xyz.copy()
+    nan_row[3] = np.nan
+    dec = decode_msg(encode_pointcloud2(nan_row, None, times))
+    np.testing.assert_array_equal(dec.time_ns, np.delete(times, 3))  # times follow the finite rows
+    with pytest.raises(ValueError, match="values for"):
+        encode_pointcloud2(xyz, None, times[:-1])
+    with pytest.raises(ValueError, match="2\\^32"):
+        encode_pointcloud2(xyz, None, -times)

@@ -11,7 +11,7 @@ from hd2reg_ros.config import Config, ModelConfig
 from hd2reg_ros.geometry.se3 import (invert, random_transform, rre_deg, rte_m, transform_from_pose,
                                      transform_points)
 from hd2reg_ros.geometry.subsample import grid_subsample
-from hd2reg_ros.registration.acceptance import TESTS, Evidence, accept
+from hd2reg_ros.registration.acceptance import TESTS, Evidence, accept, alignment_evidence, visibility
 from hd2reg_ros.registration.fpfh import FpfhRegistrar
 from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
 from scene_helpers import structured_scene
@@ -29,7 +29,8 @@ def off(**limits) -> Config:
 
 def good_evidence(backend="hd2reg") -> Evidence:
     return Evidence(backend=backend, source_points=5000, overlap=0.8, overlap_rmse=0.2, structure_points=2000,
-                    structure_overlap=0.85, normal_agreement=0.9, coarse_inliers=150, coarse_inlier_ratio=0.08,
+                    structure_overlap=0.85, normal_agreement=0.9, visible_structure_points=1800,
+                    visible_structure_overlap=0.9, free_space_violation=0.02, coarse_inliers=150, coarse_inlier_ratio=0.08,
                     fine_inliers=3000, fine_inlier_ratio=0.99, coarse_final_deg=0.3, coarse_final_m=0.1,
                     inlier_overlap_score=0.7, inlier_saliency=0.5)
 
@@ -179,3 +180,45 @@ def test_out_of_domain_3dmatch_pair_is_rejected_by_both_backends(real_data):
         result = registrar.register(src, tgt)
         assert not result.success, (registrar.name, result.evidence)
         assert result.reason
+
+
+# --- visibility: what the target's sensor could have seen --------------------------------------------------------
+
+def _wall_scan(x: float, half_width: float = 10.0, step: float = 0.3) -> np.ndarray:
+    """A wall x metres ahead of the sensor, as a voxelised scan sees it."""
+    y, z = np.meshgrid(np.arange(-half_width, half_width, step), np.arange(-1.5, 3.0, step))
+    return np.column_stack([np.full(y.size, x), y.ravel(), z.ravel()])
+
+
+def test_visibility_splits_seen_hidden_and_seen_through():
+    target = _wall_scan(10.0)
+    on_wall = target[::7] + [0.05, 0.0, 0.0]
+    behind = on_wall * 1.5                   # along the same rays, hidden by the wall: not visible
+    in_front = on_wall * 0.5                 # where the target saw empty space: a violation
+    aside = on_wall * [-1.0, 1.0, 1.0]       # behind the sensor: the target has no return there
+    visible, through = visibility(target, np.vstack([on_wall, behind, in_front, aside]), gate=0.6)
+    k = len(on_wall)
+    assert visible[:k].all() and not through[:k].any()
+    assert not visible[k:2 * k].any()
+    assert visible[2 * k:3 * k].all() and through[2 * k:3 * k].all()
+    assert not visible[3 * k:].any()
+
+
+def test_a_right_pose_of_a_partly_shared_view_has_a_high_visible_structure_overlap():
+    # Source sees the target's wall plus a second wall off to the side that the target never saw (outside its
+    # returns): the plain structure overlap halves, the visible one stays whole. Shift the source 3 m towards the
+    # wall (a wrong pose): the wall lands in the space the target saw through.
+    from scipy.spatial import cKDTree
+
+    target = _wall_scan(10.0)
+    side = _wall_scan(10.0) @ np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # at y = -10, facing
+    side = side[side[:, 0] > 1.0]
+    source = np.vstack([target, side])
+    normals = np.vstack([np.tile([1.0, 0.0, 0.0], (len(target), 1)), np.tile([0.0, 1.0, 0.0], (len(side), 1))])
+    tree = cKDTree(target)
+    right = alignment_evidence(tree, source, 0.6, np.tile([1.0, 0.0, 0.0], (len(target), 1)), normals, np.eye(3))
+    assert right.structure_overlap < 0.75 and right.visible_structure_overlap > 0.95
+    assert right.free_space_violation < 0.02
+    wrong = alignment_evidence(tree, source - [3.0, 0.0, 0.0], 0.6, np.tile([1.0, 0.0, 0.0], (len(target), 1)),
+                               normals, np.eye(3))
+    assert wrong.visible_structure_overlap < 0.1 and wrong.free_space_violation > 0.5

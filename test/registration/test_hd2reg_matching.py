@@ -11,6 +11,7 @@ from hd2reg_ros.geometry.se3 import invert, random_transform, rre_deg, rte_m, tr
 from hd2reg_ros.geometry.subsample import grid_subsample
 from hd2reg_ros.registration.global_match import ransac_on_correspondences
 from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
+from hd2reg_ros.registration.surface import gicp_align
 from scene_helpers import structured_scene
 
 
@@ -76,7 +77,8 @@ def test_gicp_refinement_pulls_a_close_start_onto_the_surface(pair):
     rng = np.random.default_rng(8)
     start = random_transform(rng, max_angle_deg=1.0, max_translation=0.2) @ T_gt
     assert rre_deg(start, T_gt) > 0.2 or rte_m(start, T_gt) > 0.05
-    T = matcher()._gicp(src, tgt, start)
+    m = matcher()
+    T = gicp_align(m.surface(src), m.surface(tgt), start, 2.0 * m.model_config.first_voxel)
     assert rre_deg(T, T_gt) < 0.05 and rte_m(T, T_gt) < 0.01
 
 
@@ -200,8 +202,9 @@ def test_a_result_that_agrees_with_the_prior_costs_no_second_refinement(pair, mo
     fs, ft = oracle_outputs(src, tgt, T_gt, np.random.default_rng(0), outlier_fraction=0.5)
     m = matcher()
     calls = []
-    original = m._gicp
-    monkeypatch.setattr(m, "_gicp", lambda *a: calls.append(1) or original(*a))
+    import hd2reg_ros.registration.hd2reg_registrar as registrar_module
+
+    monkeypatch.setattr(registrar_module, "gicp_align", lambda *a: calls.append(1) or gicp_align(*a))
     result = m.register_features(src, tgt, fs, ft, initial_guess=T_gt)
     assert result.success and result.counts["from_initial_guess"] == 0 and len(calls) == 1
 

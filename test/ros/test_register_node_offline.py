@@ -98,9 +98,9 @@ def test_reset_and_diagnostics_answer_during_a_backlog(in_process):
     node = in_process(**{"node.diagnostics_period_sec": 0.2})
     add = node.odometry.add
 
-    def slow_add(stamp_ns, xyz):
+    def slow_add(stamp_ns, xyz, point_times_ns=None):
         time.sleep(0.4)
-        return add(stamp_ns, xyz)
+        return add(stamp_ns, xyz, point_times_ns)
 
     node.odometry.add = slow_add
     n = 15

@@ -148,7 +148,8 @@ def test_fpfh_preparation_keys_restart_the_odometry_and_matching_keys_do_not(ros
 def test_odometry_step_registers_every_kth_frame(ros):
     node = ros()
     added = []
-    node.odometry.add = lambda stamp, xyz: added.append(stamp) or OdometryStep(stamp, REJECTED, None, None, "fake")
+    node.odometry.add = lambda stamp, xyz, times=None: added.append(stamp) or OdometryStep(stamp, REJECTED, None,
+                                                                                            None, "fake")
     assert set_param(node, "odometry.step", 2).successful
     assert wait_for(lambda: node.config.odometry.step == 2)
     xyz = np.zeros((10, 3))

@@ -130,6 +130,29 @@ def test_synthetic_distance_and_correspondences(synth: SyntheticPairDataset,
     assert len(seen_ranges) == 2
 
 
+def test_synthetic_turned_sources_have_exact_ground_truth_and_off_changes_nothing(
+        synth: SyntheticPairDataset, synth_samples: list[PairSample]) -> None:
+    kw = dict(styles=["urban", "suburban"], sensors=["vlp16"], distance_ranges=RANGES, voxel=0.3, pairs_per_world=3,
+              frames_per_world=40, augment=None, max_points=None, min_correspondences=500, overlap_radius=0.45,
+              flat_ground_fraction=0.5)
+    turned = SyntheticPairDataset([11, 12], turned_fraction=1.0, max_turn_deg=60.0, max_tilt_deg=10.0, **kw)
+    angles = []
+    for k in range(len(turned)):
+        s = turned[k]
+        assert s.meta["turned"]
+        world, poses = turned.world(s.meta["seed"])
+        i, j = s.meta["frames"]
+        # The source was scanned from a turned pose: the GT still puts its points on the world's surfaces.
+        on_mesh = world.scene.distance(transform_points(poses[j] @ s.T_tgt_src, s.src.astype(np.float64)))
+        assert np.median(on_mesh) < 0.05
+        drive = invert(poses[j]) @ poses[i]
+        angles.append(rotation_angle_deg((invert(drive) @ s.T_tgt_src)[:3, :3]))
+    assert max(angles) > 5.0  # the turns are real
+    off = SyntheticPairDataset([11, 12], turned_fraction=0.0, **kw)
+    assert not off[0].meta["turned"]
+    np.testing.assert_array_equal(off[0].src, SyntheticPairDataset([11, 12], **kw)[0].src)
+
+
 def test_synthetic_replacement_flag_and_cap(synth: SyntheticPairDataset, synth_samples: list[PairSample]) -> None:
     # A threshold just above item 0's first attempt forces a deterministic replacement by a later attempt.
     need = synth_samples[0].meta["n_correspondences"] + 1

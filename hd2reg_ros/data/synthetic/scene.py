@@ -10,6 +10,10 @@ Styles:
   street lights, parked cars, a few trees.
 - ``'suburban'``: houses with gable roofs set back behind hedges and fences, many trees and bushes.
 - ``'road'``: country road with sparse structure: poles, signs, guard rails, bushes, trees, few walls.
+- ``'campus'``: a footpath between buildings of mixed footprints close by and at odd angles (some L-shaped, so
+  corners and courtyards face the path), many trees, low walls, benches, bike racks and lamp posts: the
+  short-range, structure-rich surroundings of hand-held and Livox captures, where a street's long facades and
+  open road give way to clutter at 3-20 m.
 
 Objects are merged per kind into a handful of meshes, keeping the ray caster's geometry count small; every
 triangle carries a reflectance in [0, 1] that the sensor model turns into intensity.
@@ -26,13 +30,14 @@ from scipy.spatial import cKDTree
 
 from .trajectory import Polyline
 
-STYLES = ("urban", "suburban", "road")
+STYLES = ("urban", "suburban", "road", "campus")
 
 # Per style: road half width (lanes + parking), sidewalk width and kerb height (the raised strip beside the road).
 _ROAD = {
     "urban": {"half_width": 6.0, "sidewalk": 3.5, "kerb_height": 0.14},
     "suburban": {"half_width": 5.0, "sidewalk": 1.8, "kerb_height": 0.12},
     "road": {"half_width": 4.0, "sidewalk": 0.3, "kerb_height": 0.12},
+    "campus": {"half_width": 2.0, "sidewalk": 0.6, "kerb_height": 0.05},
 }
 
 
@@ -551,7 +556,59 @@ def _road(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator) -> N
             _car(builder, layout, rng, xy, yaw)
 
 
-_PLACERS = {"urban": _urban, "suburban": _suburban, "road": _road}
+def _campus(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator) -> None:
+    length = layout.path.length
+    for side in (-1.0, 1.0):
+        s = rng.uniform(0.0, 8.0)
+        while s < length:  # buildings 2-14 m back, turned off the path's direction, some with a wing
+            f, d, h = rng.uniform(8.0, 35.0), rng.uniform(8.0, 20.0), rng.uniform(4.0, 20.0)
+            back, turn = rng.uniform(2.0, 14.0), rng.uniform(-0.5, 0.5)
+            xy, yaw = layout.frame(s + 0.5 * f, side * (layout.edge + back + 0.5 * d))
+            if layout.clear(xy, yaw + turn, f, d, layout.edge + 1.0):
+                _box(builder, "buildings", layout, xy, yaw + turn, f, d, h, rng.uniform(0.2, 0.8), label="buildings")
+                if rng.random() < 0.4:  # a wing at one end, at right angles: an L with a corner facing the path
+                    R = _yaw_matrix(yaw + turn)[:2, :2]
+                    end = rng.choice([-1.0, 1.0])
+                    wing_d = rng.uniform(6.0, 12.0)
+                    wxy = xy + R @ np.array([end * (0.5 * f - 0.5 * wing_d), -side * (0.5 * d + 0.5 * wing_d)])
+                    if layout.clear(wxy, yaw + turn, wing_d, wing_d, layout.edge + 1.0):
+                        _box(builder, "buildings", layout, wxy, yaw + turn, wing_d, wing_d, h * rng.uniform(0.5, 1.0),
+                             rng.uniform(0.2, 0.8))
+            s += f + rng.uniform(3.0, 15.0)
+        for s in np.arange(rng.uniform(0.0, 5.0), length, 5.0):  # trees and bushes in the strip beside the path
+            if rng.random() < 0.5:
+                xy, _ = layout.frame(s + rng.uniform(0, 5), side * (layout.edge + rng.uniform(0.8, 6.0)))
+                _tree(builder, layout, rng, xy, size=rng.uniform(0.6, 1.2))
+            if rng.random() < 0.35:
+                xy, _ = layout.frame(s + rng.uniform(0, 5), side * (layout.edge + rng.uniform(0.5, 4.0)))
+                _bush(builder, layout, rng, xy)
+        for s in np.arange(rng.uniform(0.0, 15.0), length, rng.uniform(15.0, 25.0)):
+            xy, yaw = layout.frame(s, side * (layout.half_width + 0.3))
+            _pole(builder, layout, rng, xy, yaw, side, 0.0, light=True)
+        s = rng.uniform(0.0, 20.0)
+        while s < length:  # low walls and planters' edges along the path
+            run = rng.uniform(4.0, 20.0)
+            h, o = rng.uniform(0.4, 1.2), side * (layout.edge + rng.uniform(0.2, 1.5))
+            profile = np.array([[0.0, -0.2], [0.0, h], [0.3, h], [0.3, -0.2]]) * [side, 1] + [o, 0]
+            _sweep(builder, "walls", layout, s, min(s + run, length), profile, rng.uniform(0.3, 0.6), step=1.0,
+                   caps=True, label="walls")
+            s += run + rng.uniform(10.0, 40.0)
+        for s in np.arange(rng.uniform(0.0, 10.0), length, 10.0):  # benches and bike racks at the path's edge
+            if rng.random() < 0.3:
+                xy, yaw = layout.frame(s, side * (layout.half_width + 0.4))
+                if rng.random() < 0.5:
+                    builder.add_template("furniture", "box", (1.8, 0.5, 0.8), yaw,
+                                         [xy[0], xy[1], float(layout.ground.height(xy[None])[0]) - 0.3],
+                                         rng.uniform(0.2, 0.6), label="benches")
+                else:
+                    for k in range(int(rng.integers(3, 7))):
+                        bxy, byaw = layout.frame(s + 0.8 * k, side * (layout.half_width + 0.5))
+                        builder.add_template("furniture", "box", (0.05, 0.8, 1.1), byaw,
+                                             [bxy[0], bxy[1], float(layout.ground.height(bxy[None])[0]) - 0.3], 0.7,
+                                             label=None if k else "bike_racks")
+
+
+_PLACERS = {"urban": _urban, "suburban": _suburban, "road": _road, "campus": _campus}
 
 
 def build_scene(rng: np.random.Generator, style: str, path_xy: np.ndarray, flat_ground: bool = False,
@@ -560,7 +617,7 @@ def build_scene(rng: np.random.Generator, style: str, path_xy: np.ndarray, flat_
 
     Args:
         rng: the only source of randomness.
-        style: ``'urban'``, ``'suburban'`` or ``'road'``.
+        style: one of ``STYLES`` (module docstring).
         path_xy: (M, 2) road centreline, world frame.
         flat_ground: the plane z = 0 instead of rolling terrain (for judging global registration, where
             undulations would give local methods an unrealistic hold).

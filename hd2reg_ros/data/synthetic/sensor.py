@@ -2,8 +2,12 @@
 Livox-style non-repetitive ones.
 
 Sensor frame: x forward, y left, z up, origin at the optical centre. Every ray has a firing time in
-[0, ``period_s``) (``scan_timed``); a scan is cast from one pose (no motion distortion during the sweep), so the
-pose of a scan is exact ground truth for every point in it. Patterns:
+[0, ``period_s``) after the sweep's start (``scan_timed``). Without a twist a scan is cast from one pose (no motion
+distortion), so the pose of a scan is exact ground truth for every point in it. With a twist (``scan_timed(...,
+twist=xi)``, the sensor moving during the sweep) each ray is cast from the pose at its own firing time tau,
+``T_world_lidar @ exp(tau xi)``, and its point is returned as the sensor measures it: direction x range in the
+sensor frame *at tau*. A driver labels that sweep with one frame and stamp, which is the motion distortion;
+``exp(tau xi) @ p`` is the point in the frame at the sweep's start, exactly. Patterns:
 
 - ``spinning``: ``n_beams`` lasers evenly spaced in elevation, ``azimuth_steps`` firings per revolution (one
   revolution per period), a random azimuth phase per revolution; a firing's time is its azimuth step.
@@ -107,16 +111,31 @@ class SensorModel:
         xyz, intensity, _ = self.scan_timed(scene, T_world_lidar, rng)
         return xyz, intensity
 
-    def scan_timed(self, scene: Scene, T_world_lidar: np.ndarray,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``scan`` plus each point's firing time (N,) float64 in [0, period_s) after the frame's start."""
+    def scan_timed(self, scene: Scene, T_world_lidar: np.ndarray, rng: np.random.Generator,
+                   twist: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``scan`` plus each point's firing time (N,) float64 in [0, period_s) after the frame's start.
+
+        twist: None (every ray from ``T_world_lidar``) or (6,) body-frame twist (v [m/s], omega [rad/s]) of the
+        sensor during the sweep: a ray fired at tau leaves from ``T_world_lidar @ exp(tau * twist)`` and its point
+        is in the sensor frame at tau (module docstring). The firing times are whole nanoseconds then, so that the
+        times stored with the scan are the exact ones the rays were cast at.
+        """
         import open3d as o3d
+
+        from ...geometry.twist import exp_rt
 
         T = np.asarray(T_world_lidar, dtype=np.float64)
         dirs, times = self.rays(rng)
-        dirs_world = dirs @ T[:3, :3].T
         rays = np.empty((len(dirs), 6), dtype=np.float32)
-        rays[:, :3] = T[:3, 3]
+        if twist is None:
+            dirs_world = dirs @ T[:3, :3].T
+            rays[:, :3] = T[:3, 3]
+        else:
+            times = np.round(times * 1e9) * 1e-9
+            R_tau, t_tau = exp_rt(np.asarray(twist, dtype=np.float64).reshape(1, 6) * times[:, None])
+            R_world = T[:3, :3] @ R_tau  # (M, 3, 3): world <- sensor at each ray's firing time
+            dirs_world = np.einsum("mij,mj->mi", R_world, dirs)
+            rays[:, :3] = t_tau @ T[:3, :3].T + T[:3, 3]
         rays[:, 3:] = dirs_world
         hits = scene.raycasting.cast_rays(o3d.core.Tensor(rays))
         t_hit = hits["t_hit"].numpy()

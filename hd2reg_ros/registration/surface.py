@@ -1,0 +1,77 @@
+"""A voxelised cloud's local geometry, computed once on first use and kept with the cloud.
+
+Registration needs three things of each voxelised cloud after the network: unit normals (the acceptance evidence
+and the degeneracy check), a kd-tree of the target (overlap and support queries) and, for GICP, small_gicp's
+point cloud with per-point covariances and its kd-tree. ``small_gicp.align`` on raw arrays rebuilds the last two on
+every call (downsampling, covariances, tree: ~2/3 of its time on a 12k-point pair); built here once, a frame
+that is a target in one odometry step and a source in the next prepares each of them once, and the prior
+cross-check's second GICP prepares nothing.
+
+Normals come from Open3D's tensor API (the same hybrid radius / 30-neighbour estimate as the legacy one, to
+1e-9 in the normal direction, and ~30 % faster); covariances are small_gicp's own, from ``gicp_neighbors`` neighbours (``hd2reg.gicp_neighbors``, 20: small_gicp's
+default of 10 on a 16-beam scan voxelised at 0.3 m takes most neighbours from one ring, a near-degenerate
+covariance that leaves GICP's rotation about 0.5-1 deg off; docs/SENSORS.md measures both).
+"""
+
+from __future__ import annotations
+
+import os
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+NORMAL_MAX_NN = 30
+
+
+class Surface:
+    """Normals, kd-tree and GICP covariances of one voxelised cloud, each built on first use.
+
+    Args:
+        points: (N, 3) float64 voxelised points, sensor frame.
+        normal_radius: search radius of the normal estimate [m].
+        threads: worker threads of small_gicp (0 = every core).
+        gicp_neighbors: neighbours of each GICP covariance.
+    """
+
+    def __init__(self, points: np.ndarray, normal_radius: float, threads: int = 0, gicp_neighbors: int = 20) -> None:
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        self.normal_radius = float(normal_radius)
+        self.gicp_neighbors = int(gicp_neighbors)
+        self.threads = int(threads) if threads and threads > 0 else (os.cpu_count() or 1)
+
+    @cached_property
+    def normals(self) -> np.ndarray:
+        """(N, 3) unit normals (sign arbitrary)."""
+        import open3d as o3d
+
+        cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(self.points))
+        cloud.estimate_normals(max_nn=NORMAL_MAX_NN, radius=self.normal_radius)
+        return cloud.point.normals.numpy()
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        """scipy kd-tree of the points."""
+        return cKDTree(self.points)
+
+    @cached_property
+    def gicp(self) -> tuple[Any, Any]:
+        """(small_gicp.PointCloud with covariances, small_gicp.KdTree) of the points."""
+        import small_gicp
+
+        cloud = small_gicp.PointCloud(self.points)
+        tree = small_gicp.KdTree(cloud, num_threads=self.threads)
+        small_gicp.estimate_covariances(cloud, tree, num_neighbors=self.gicp_neighbors, num_threads=self.threads)
+        return cloud, tree
+
+
+def gicp_align(source: Surface, target: Surface, T0: np.ndarray, max_correspondence: float) -> np.ndarray:
+    """GICP of source onto target from T0 (4, 4) T_target_source; T0 back when it does not converge."""
+    import small_gicp
+
+    (src_cloud, _), (tgt_cloud, tgt_tree) = source.gicp, target.gicp
+    result = small_gicp.align(tgt_cloud, src_cloud, tgt_tree, init_T_target_source=np.asarray(T0, dtype=np.float64),
+                              registration_type="GICP", max_correspondence_distance=max_correspondence,
+                              num_threads=target.threads)
+    return np.asarray(result.T_target_source) if result.converged else np.asarray(T0, dtype=np.float64)

@@ -1,0 +1,41 @@
+"""The per-cloud surface cache: the same normals, trees and GICP result as computing them from scratch."""
+
+import numpy as np
+import open3d as o3d
+import small_gicp
+
+from hd2reg_ros.geometry.se3 import random_transform, transform_points
+from hd2reg_ros.geometry.subsample import grid_subsample
+from hd2reg_ros.registration.surface import Surface, gicp_align
+from scene_helpers import structured_scene
+
+
+def _clouds():
+    rng = np.random.default_rng(3)
+    tgt = grid_subsample(structured_scene(3), 0.3)
+    T = random_transform(rng, max_angle_deg=5.0, max_translation=1.0)
+    src = grid_subsample(transform_points(np.linalg.inv(T), tgt) + rng.normal(0, 0.01, tgt.shape), 0.3)
+    return src, tgt, T
+
+
+def test_normals_are_open3d_hybrid_normals_and_built_once():
+    _, tgt, _ = _clouds()
+    surface = Surface(tgt, normal_radius=0.9)
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
+    legacy.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.9, max_nn=30))
+    cos = np.abs(np.einsum("ij,ij->i", surface.normals, np.asarray(legacy.normals)))
+    assert surface.normals.shape == tgt.shape and cos.min() > 0.9999
+    assert surface.normals is surface.normals and surface.gicp is surface.gicp and surface.tree is surface.tree
+
+
+def test_gicp_on_the_cached_surfaces_equals_small_gicp_on_raw_arrays():
+    src, tgt, T = _clouds()
+    start = random_transform(np.random.default_rng(4), max_angle_deg=1.0, max_translation=0.2) @ T
+    raw = small_gicp.align(tgt, src, init_T_target_source=start, registration_type="GICP",
+                           downsampling_resolution=0.3, max_correspondence_distance=0.6, num_threads=2)
+    cached = gicp_align(Surface(src, 0.9, threads=2, gicp_neighbors=10), Surface(tgt, 0.9, threads=2,
+                                                                               gicp_neighbors=10), start, 0.6)
+    assert raw.converged
+    # small_gicp re-voxelises already voxelised points on its own grid: a few points may merge, hence not exact.
+    assert np.abs(cached - np.asarray(raw.T_target_source)).max() < 1e-3
+    assert np.abs(cached - T)[:3, 3].max() < 0.05
