@@ -18,8 +18,9 @@ from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 from hd2reg_ros.data.pointcloud2 import encode_pointcloud2  # noqa: E402
 
 
-def cloud_msg(xyz: np.ndarray, stamp_ns: int, frame_id: str = "velodyne") -> PointCloud2:
-    enc = encode_pointcloud2(xyz)
+def cloud_msg(xyz: np.ndarray, stamp_ns: int, frame_id: str = "velodyne",
+              point_times_ns: np.ndarray | None = None) -> PointCloud2:
+    enc = encode_pointcloud2(xyz, None, point_times_ns)
     msg = PointCloud2()
     msg.header.frame_id = frame_id
     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)

@@ -8,26 +8,14 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
-
-from hd2reg_ros.data.pointcloud2 import encode_pointcloud2  # noqa: E402
-
+from dds_helpers import cloud_msg  # noqa: E402
 from scene_helpers import structured_scene  # noqa: E402
 
 BASE_NS = 1_700_000_000_000_000_000
 
 
 def timed_msg(xyz, times, stamp_ns):
-    enc = encode_pointcloud2(xyz, None, times)
-    msg = PointCloud2()
-    msg.header.frame_id = "velodyne"
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-    msg.height, msg.width = enc.height, enc.width
-    msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count) for f in enc.fields]
-    msg.is_bigendian, msg.point_step, msg.row_step, msg.is_dense = enc.is_bigendian, enc.point_step, \
-        enc.row_step, enc.is_dense
-    msg.data = enc.data
-    return msg
+    return cloud_msg(xyz, stamp_ns, point_times_ns=times)
 
 
 def wait_for(cond, timeout=10.0):
