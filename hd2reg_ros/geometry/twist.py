@@ -43,7 +43,7 @@ def exp_rt(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def exp_apply(xi: np.ndarray, points: np.ndarray) -> np.ndarray:
     """exp(xi_k) applied to point k: (N, 6) twists, (N, 3) points -> (N, 3) float64.
 
-    Written on the vectors (cross products), not through (N, 3, 3) matrices: a 120k-point sweep costs a few ms.
+    Written on the vectors (cross products), not through (N, 3, 3) matrices: no (N, 3, 3) temporaries per sweep.
     """
     xi = np.asarray(xi, dtype=np.float64).reshape(-1, 6)
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)

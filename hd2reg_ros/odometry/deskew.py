@@ -8,8 +8,8 @@ sits at ``exp(tau xi)`` in the frame at the stamp, so a point p measured then is
 
     p_stamp = exp(tau xi) @ p
 
-(per point, the exact SE(3) exponential: :func:`hd2reg_ros.geometry.twist.exp_scaled_apply`, a few ms for a
-120k-point sweep). KISS-ICP deskews with the
+(per point, the exact SE(3) exponential: :func:`hd2reg_ros.geometry.twist.exp_scaled_apply`). KISS-ICP deskews
+with the
 same constant-velocity model from the last motion, but to the sweep's end, on stamps min-max normalised to
 [0, 1]; here the times stay seconds relative to the header stamp, so the target is the stamp's pose (whatever
 instant of the sweep the driver stamps: a negative tau, before the stamp, moves back in time) and the result is

@@ -3,14 +3,16 @@
 Registration needs three things of each voxelised cloud after the network: unit normals (the acceptance evidence
 and the degeneracy check), a kd-tree of the target (overlap and support queries) and, for GICP, small_gicp's
 point cloud with per-point covariances and its kd-tree. ``small_gicp.align`` on raw arrays rebuilds the last two on
-every call (downsampling, covariances, tree: ~2/3 of its time on a 12k-point pair); built here once, a frame
+every call (downsampling, covariances, tree); built here once, a frame
 that is a target in one odometry step and a source in the next prepares each of them once, and the prior
 cross-check's second GICP prepares nothing.
 
-Normals come from Open3D's tensor API (the same hybrid radius / 30-neighbour estimate as the legacy one, to
-1e-9 in the normal direction, and ~30 % faster); covariances are small_gicp's own, from ``gicp_neighbors`` neighbours (``hd2reg.gicp_neighbors``, 20: small_gicp's
-default of 10 on a 16-beam scan voxelised at 0.3 m takes most neighbours from one ring, a near-degenerate
-covariance that leaves GICP's rotation about 0.5-1 deg off; docs/SENSORS.md measures both).
+Normals come from Open3D's tensor API (the same hybrid radius / 30-neighbour estimate as the legacy one:
+test/registration/test_surface.py); covariances are small_gicp's own, from ``gicp_neighbors`` neighbours
+(``hd2reg.gicp_neighbors``, 20): small_gicp's default of 10 on a 16-beam scan voxelised at 0.3 m takes most
+neighbours from one ring, a near-degenerate covariance that leaves GICP's rotation tenths of a degree off
+(docs/SENSORS.md: 16-beam pairs within 0.5 deg / 0.2 m, 79 % with 10 neighbours and the previous acceptance,
+100 % now).
 """
 
 from __future__ import annotations
