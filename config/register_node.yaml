@@ -35,6 +35,7 @@ register_node:
       ransac_max_iterations: 50000
       ransac_confidence: 0.9999
       min_coarse_inliers: 8
+      hypotheses: 5
       cell_radius: 1.5
       fine_gate: 0.45
       fine_max_pairs: 2000
@@ -49,7 +50,7 @@ register_node:
       hd2reg_min_overlap: 0.0
       hd2reg_min_structure_overlap: 0.35
       hd2reg_min_visible_structure_overlap: 0.0
-      hd2reg_max_free_space_violation: 0.05
+      hd2reg_max_free_space_violation: 0.07
       hd2reg_min_normal_agreement: 0.6
       hd2reg_max_overlap_rmse: 0.0
       hd2reg_min_fine_inlier_ratio: 0.0
@@ -71,6 +72,7 @@ register_node:
       strategy: tracked
       step: 1
       track_voxel_m: 1.0
+      track_refine: none
       track_max_points_per_voxel: 20
       track_gap_check_sec: 0.3
       track_max_gap_sec: 1.5

@@ -44,5 +44,8 @@ optim:
   epoch_steps: 250
   max_steps: 4000
   checkpoint_every: 50
+  # one torch thread beside the DataLoader worker: on 2 shared cores torch's default 2 threads ran 5x slower
+  # (docs/TRAINING.md); a GPU run is not bound by it
+  threads: 1
   seed: 2
   init_from: hd2reg_ros/weights/hd2reg_lidar.pt

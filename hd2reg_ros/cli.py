@@ -20,7 +20,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     seq_dir = generate_sequence(args.out, frames=args.frames, seed=args.seed, sequence=args.sequence,
                                 sensor=args.sensor, style=args.style, flat_ground=args.flat_ground,
                                 progress=not args.quiet, motion_distortion=args.motion_distortion,
-                                speed=args.speed)
+                                speed=args.speed, motion=args.motion)
     print(seq_dir)
     return 0
 
@@ -257,7 +257,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record each sweep while the sensor moves (stamp = sweep start); per-point times in "
                         "point_times/%%06d.bin (uint32 ns since the stamp)")
     s.add_argument("--speed", type=float, default=None,
-                   help="constant speed [m/s] (default: a smooth 5-15 m/s); e.g. 15 for a fast vehicle")
+                   help="constant speed [m/s] (default: a smooth 5-15 m/s, walking 0.8-1.8); e.g. 15 for a fast "
+                        "vehicle")
+    s.add_argument("--motion", choices=["vehicle", "handheld"], default="vehicle",
+                   help="a drive, or a walk with the sensor in hand (looking around in fast turns of up to 60 deg, "
+                        "swaying by up to 8 deg)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_synth)
 

@@ -79,6 +79,10 @@ class OdometryConfig(_Section):
     track_voxel_m: float = Field(1.0, gt=0.0, description="tracked: voxel of the local map; the scan is "
                                                           "subsampled at 0.5x (map) and 1.5x (ICP) of it (KISS-ICP: "
                                                           "max range / 100) [m]")
+    track_refine: Literal["none", "vgicp"] = Field("none", description="tracked: refine the ICP onto the local "
+                                                                        "map by VGICP onto a Gaussian voxel map "
+                                                                        "beside it (hand-held and Livox-style "
+                                                                        "scans: config/handheld.yaml) or not")
     track_max_points_per_voxel: int = Field(20, ge=1, description="tracked: points kept per map voxel (bounds "
                                                                   "the map with preprocess.max_range)")
     track_gap_check_sec: float = Field(0.3, gt=0.0, description="tracked: a frame later than this after the "
@@ -190,6 +194,9 @@ class HD2RegConfig(_Section):
     ransac_max_iterations: int = Field(50_000, ge=100, description="coarse RANSAC iteration cap")
     ransac_confidence: float = Field(0.9999, gt=0.0, lt=1.0, description="coarse RANSAC stop confidence")
     min_coarse_inliers: int = Field(8, ge=3, description="fewer coarse inliers: report failure")
+    hypotheses: int = Field(5, ge=1, le=20, description="coarse hypotheses verified (numpy RANSAC): when the most "
+                                                        "supported one fails the checks, the next distinct ones "
+                                                        "go through the local stage and the acceptance too")
     cell_radius: float = Field(1.5, gt=0.0, description="local cell radius around each coarse inlier [m]")
     fine_gate: float = Field(0.45, gt=0.0, description="fine matches farther apart after the coarse "
                                                        "transform are dropped [m]")
@@ -231,7 +238,7 @@ class AcceptanceConfig(_Section):
                                                 "overlap over the source points the target's sensor could have "
                                                 "seen (not outside its view or behind its returns) below this: "
                                                 "reject")
-    hd2reg_max_free_space_violation: float = Field(0.05, ge=0.0, le=1.0, description="hd2reg: fraction of those "
+    hd2reg_max_free_space_violation: float = Field(0.07, ge=0.0, le=1.0, description="hd2reg: fraction of those "
                                                 "points in space the target saw through (in front of its first "
                                                 "return) above this: reject")
     hd2reg_min_normal_agreement: float = Field(0.6, ge=0.0, le=1.0, description="hd2reg: fraction of overlapping "

@@ -6,25 +6,25 @@ sensor, under the protocol that fits the sensor.
 - Livox-style sensors (``avia``, ``mid360``): the Livox protocol of :mod:`hd2reg_ros.eval.sensor_pairs` (2-7 m,
   turned up to 60 deg, >= 30 % overlap); the #15 target is RR >= 95 % with FPFH + RANSAC as the reference to beat.
 
-Seeds default to 980-982, used by no training or validation set (``config/train_lidar*.yaml``: 100-159, 900-903)
+Seeds default to 980-983, used by no training or validation set (``config/train_*.yaml``: 100-159, 900-903)
 nor by ``hd2reg benchmark`` (990-995). Both methods register the same pairs in the same run, alternating pair by
 pair, with the configuration defaults (``--set`` overrides both, e.g. ``fpfh.ransac_max_iterations=1000000``).
 
     .venv/bin/python scripts/bench_sensors.py [--sensors vlp16 vlp32 avia mid360] [--seeds 980 981 982]
-        [--pairs 8] [--checkpoint P] [--json results/sensors.json] [--md docs/SENSORS.md]
+        [--pairs 8] [--checkpoint '' runs/x/best.pt ...] [--skip-fpfh] [--json results/sensors.json]
+        [--md docs/SENSORS.md]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from hd2reg_ros.eval.report_files import add_report_arguments, measure_or_load, read_json, write_page
+
 LIVOX_PATTERNS = ("rosette", "oscillating")
 PRECISE_DEG, PRECISE_M = 0.5, 0.2
 
@@ -65,9 +65,14 @@ def run(args) -> dict:
     from hd2reg_ros.registration.fpfh import FpfhRegistrar
     from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
 
-    config = Config().with_overrides({**({"hd2reg.checkpoint": args.checkpoint} if args.checkpoint else {}),
-                                      **dict(kv.split("=", 1) for kv in args.set)})
-    methods = {"HD2Reg + GICP": HD2RegRegistrar(config), "FPFH + RANSAC + ICP": FpfhRegistrar(config)}
+    config = Config().with_overrides(dict(kv.split("=", 1) for kv in args.set))
+    checkpoints = args.checkpoint or [""]
+    methods = {}
+    for ckpt in checkpoints:  # one HD2Reg row per model; a label when several are compared
+        label = "" if len(checkpoints) == 1 else f" [{ckpt or 'shipped'}]"
+        methods[f"HD2Reg + GICP{label}"] = HD2RegRegistrar(config.with_overrides({"hd2reg.checkpoint": ckpt}))
+    if not args.skip_fpfh:
+        methods["FPFH + RANSAC + ICP"] = FpfhRegistrar(config)
     out: dict = {"seeds": args.seeds, "set": args.set, "sensors": {}}
     for sensor in args.sensors:
         cases = []
@@ -99,7 +104,7 @@ def run(args) -> dict:
     return out
 
 
-def markdown(out: dict, command: str, before: dict | None = None) -> str:
+def markdown(out: dict, command: str, before: dict | None = None, before_label: str = "") -> str:
     """The table of a run; with ``before`` (another run on the same pairs, e.g. the previous defaults through
     ``--set``) its RR and precise rates beside them."""
     from hd2reg_ros.eval.benchmark import machine
@@ -111,7 +116,8 @@ def markdown(out: dict, command: str, before: dict | None = None) -> str:
              "configuration defaults" + (f" and `--set {' '.join(out['set'])}`" if out["set"] else "") + ". "
              f"RR: a result reported as a success with RRE < 5 deg and RTE < 2 m; precise: RRE < {PRECISE_DEG} deg "
              f"and RTE < {PRECISE_M} m; wrong accepted: a success outside RR (the acceptance test's miss).", "",
-             *([f"*before*: the same pairs with `--set {' '.join(before['set'])}`.", ""] if before else []),
+             *([f"*before*: the same pairs with {before_label or '`--set ' + ' '.join(before['set']) + '`'}.", ""]
+               if before else []),
              "| sensor | protocol | pairs | points/cloud | method | RR | precise | "
              + ("RR before | precise before | " if before else "")
              + "reported failures | wrong accepted | RRE deg | RTE m | ms/pair |",
@@ -140,21 +146,17 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="*", default=[980, 981, 982, 983])
     p.add_argument("--pairs", type=int, default=8, help="pairs per seed and sensor")
     p.add_argument("--frames", type=int, default=120, help="frames of each held-out drive")
-    p.add_argument("--checkpoint", default="", help="model (default: the shipped one)")
+    p.add_argument("--checkpoint", nargs="*", default=[],
+                   help="models: checkpoint files, '' for the shipped one; one HD2Reg row each (default: the shipped one)")
+    p.add_argument("--skip-fpfh", action="store_true", help="HD2Reg rows only (model selection on dev seeds)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="configuration overrides")
-    p.add_argument("--json", default="", help="write every row here")
-    p.add_argument("--md", default="", help="write the table here, e.g. docs/SENSORS.md")
-    p.add_argument("--from-json", default="", help="render --md from this --json instead of measuring")
+    add_report_arguments(p, "docs/SENSORS.md")
     p.add_argument("--before", default="", help="an earlier --json on the same pairs to show beside this one")
+    p.add_argument("--before-label", default="", help="what --before measured (default: its --set)")
     args = p.parse_args()
-    out = json.loads(Path(args.from_json).read_text()) if args.from_json else run(args)
-    if args.json and not args.from_json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=1))
-    if args.md:
-        command = "python scripts/bench_sensors.py " + " ".join(a for a in sys.argv[1:])
-        before = json.loads(Path(args.before).read_text()) if args.before else None
-        Path(args.md).write_text(markdown(out, command, before))
+    out = measure_or_load(args, run)
+    write_page(args, "scripts/bench_sensors.py",
+               lambda command: markdown(out, command, read_json(args.before), args.before_label))
 
 
 if __name__ == "__main__":

@@ -229,3 +229,29 @@ def test_a_jump_tracking_absorbs_is_caught_by_the_next_keyframe_check(world):
     assert caught > 15 and "tracking off the registrar by 2." in steps[caught][1].reason
     for i, s in steps[caught:]:
         assert rte_m(s.T_world_frame, invert(poses[0]) @ poses[i]) < 0.1
+
+
+def test_vgicp_refinement_removes_the_point_to_point_bias_on_a_hand_held_livox_walk():
+    """Consecutive non-repetitive (Avia-like) scans of a hand-held walk sample the surfaces at different places;
+    point-to-point ICP onto the half-voxel map is biased by it, ``odometry.track_refine: vgicp`` is not."""
+    from hd2reg_ros.data.synthetic.world import SyntheticWorld
+    from hd2reg_ros.odometry.motion_model import se3_exp
+
+    world = SyntheticWorld(991, style="campus", sensor="avia", length_m=SyntheticWorld.length_for_frames(30))
+    rng = np.random.default_rng([991, 1])
+    poses, _ = world.trajectory(30, rng, motion="handheld")
+    scans = [world.scan(P, rng)[0] for P in poses[:12]]
+    errors = {}
+    for refine in ("none", "vgicp"):
+        lm = LocalMap(Config().with_overrides({"odometry.track_refine": refine}))
+        lm.update(lm.downsample(scans[0])[0], np.eye(4))
+        errs = []
+        for k in range(1, len(scans)):
+            gt = invert(poses[0]) @ poses[k]
+            frame, icp_points = lm.downsample(scans[k])
+            T, _ = lm.register(icp_points, gt @ se3_exp(np.array([0.1, 0.1, 0.0, 0.0, 0.0, 0.01])), frame=frame)
+            errs.append(rte_m(T, gt))
+            lm.update(frame, gt)  # the map from true poses: only the registration is judged
+        errors[refine] = np.array(errs)
+    assert np.median(errors["vgicp"]) < 0.01 and errors["vgicp"].max() < 0.03
+    assert np.median(errors["vgicp"]) < 0.3 * np.median(errors["none"])

@@ -9,6 +9,16 @@ Levenberg-Marquardt stops after 1-2 iterations above the ground truth's cost and
 residual into the next frame), KISS-ICP's core tracked both (0.57 m / 0.06 m off after 100 frames without any
 HD2Reg check). Nothing is hand-written here but the wiring.
 
+``odometry.track_refine: vgicp`` refines that result by small_gicp VGICP of the scan at the map's subsampling
+onto a Gaussian voxel map (``GaussianVoxelMap`` at half the map voxel) kept beside KISS-ICP's, which every
+accepted frame updates incrementally (covariances from 20 neighbours at 0.3 of the map voxel; rebuilt from the
+KISS-ICP map when that moves or restarts). Point-to-point ICP onto a map sampled at half a voxel is biased where
+consecutive scans sample the surfaces at different places: a non-repetitive (Livox-style) pattern turned by a
+hand is tracked a few centimetres off per frame, the voxels' plane-like covariances are not
+(test_tracked_odometry.py; scripts/bench_handheld.py, docs/HANDHELD.md). Incremental, because re-estimating a
+GICP target from the whole map's points cost ~0.2 s per HDL-64 frame. The refinement is kept only when it
+converges on at least half of the scan's points; either way the gate judges the final pose.
+
 Degeneracy (a flat road with nothing beside it leaves the along-road translation free): the point-to-plane
 information of the aligned ICP points with their own normals (registration/degeneracy.py).
 """
@@ -16,6 +26,7 @@ information of the aligned ICP points with their own normals (registration/degen
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -30,6 +41,9 @@ DEGENERACY_POINTS = 600
 # the tracking noise's scale; a 2 m kernel on a one-scan map of a flat road is loose for the first frames.
 INITIAL_SIGMA_M = 0.5
 FIRST_MOTION_INLIERS = 0.5  # share of the subsampled scan GICP must match for a first motion
+REFINE_NEIGHBORS = 20  # VGICP covariances: small_gicp's 10 come mostly from one ring of a sparse scan
+REFINE_SUBSAMPLE = 0.3  # VGICP scan subsampling, in map voxels
+REFINE_LEAF = 0.5  # Gaussian voxel map leaf, in map voxels
 
 
 def _rigid(T: np.ndarray) -> np.ndarray:
@@ -80,6 +94,8 @@ class LocalMap:
 
         c = config.odometry
         self.voxel = c.track_voxel_m
+        self.refine = c.track_refine
+        self.threads = config.registration.threads or os.cpu_count() or 1
         self._new_map = lambda: VoxelHashMap(self.voxel, config.preprocess.max_range,
                                             c.track_max_points_per_voxel)
         self._new_threshold = lambda: kiss_icp_pybind._AdaptiveThreshold(
@@ -93,8 +109,28 @@ class LocalMap:
         """An empty map; ``keep_threshold``: the adaptive threshold keeps what it learnt of the tracking noise
         (restarting it means a 2 m kernel again, too loose on a one-scan map of a flat road)."""
         self._map = self._new_map()
+        self._gaussians = self._new_gaussians()
+        self._prepared: tuple[np.ndarray, Any] | None = None  # (frame, its VGICP cloud) of the last register
         if not keep_threshold:
             self._threshold = self._new_threshold()
+
+    def _new_gaussians(self):
+        if self.refine != "vgicp":
+            return None
+        import small_gicp
+
+        return small_gicp.GaussianVoxelMap(REFINE_LEAF * self.voxel)
+
+    def _vgicp_cloud(self, frame: np.ndarray):
+        """The frame's small_gicp cloud with covariances (the one ``register`` prepared, when it is that frame)."""
+        if self._prepared is not None and self._prepared[0] is frame:
+            return self._prepared[1]
+        import small_gicp
+
+        cloud, _ = small_gicp.preprocess_points(np.asarray(frame, dtype=np.float64), REFINE_SUBSAMPLE * self.voxel,
+                                                num_neighbors=REFINE_NEIGHBORS, num_threads=self.threads)
+        self._prepared = (frame, cloud)
+        return cloud
 
     @property
     def empty(self) -> bool:
@@ -107,10 +143,12 @@ class LocalMap:
         frame = voxel_down_sample(np.asarray(xyz, dtype=np.float64), self.voxel * 0.5)
         return frame, voxel_down_sample(frame, self.voxel * 1.5)
 
-    def register(self, source: np.ndarray, predicted: np.ndarray,
-                 sigma: float | None = None) -> tuple[np.ndarray, str]:
+    def register(self, source: np.ndarray, predicted: np.ndarray, sigma: float | None = None,
+                 frame: np.ndarray | None = None) -> tuple[np.ndarray, str]:
         """(T_map_frame, degeneracy reason or '') from the predicted T_map_frame; ``sigma``: the kernel (and a
-        third of the correspondence distance) instead of the adaptive threshold's."""
+        third of the correspondence distance) instead of the adaptive threshold's; ``frame``: the scan at the map's
+        subsampling (``downsample``'s first cloud), which the GICP refinement aligns (its covariances need the
+        denser cloud; the ICP points otherwise)."""
         sigma = self._threshold._compute_threshold() if sigma is None else sigma
         T = self._registration.align_points_to_map(points=source, voxel_map=self._map,
                                                    initial_guess=_rigid(predicted),
@@ -118,20 +156,42 @@ class LocalMap:
         T = np.asarray(T, dtype=np.float64)
         if len(source) < 10:
             return T, f"too few points to track ({len(source)})"
+        if self.refine == "vgicp":
+            T = self._vgicp(source if frame is None else frame, T)
         # A strided subset (<= DEGENERACY_POINTS) judges the geometry at a fraction of the cost.
         sub = source[:: max(1, len(source) // DEGENERACY_POINTS)]
         world = sub @ T[:3, :3].T + T[:3, 3]
         return T, degeneracy_reason(point_to_plane_information(world, _normals(sub) @ T[:3, :3].T))
 
+    def _vgicp(self, frame: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """T refined by VGICP of ``frame`` onto the Gaussian voxel map, or T when VGICP does not converge on at
+        least half of the frame's points."""
+        import small_gicp
+
+        if self._gaussians is None or self._gaussians.size() == 0:
+            return T
+        cloud = self._vgicp_cloud(frame)
+        result = small_gicp.align(self._gaussians, cloud, init_T_target_source=T,
+                                  max_correspondence_distance=self.voxel, num_threads=self.threads)
+        if not result.converged or result.num_inliers < FIRST_MOTION_INLIERS * cloud.size():
+            return T
+        return np.asarray(result.T_target_source, dtype=np.float64)
+
     def transform(self, correction: np.ndarray) -> None:
         """Move every map point by a rigid correction (a re-anchored pose keeps its map)."""
         points = self._map.point_cloud()
         self._map = self._new_map()
+        self._gaussians = self._new_gaussians()
         if len(points):
-            self._map.add_points(points @ correction[:3, :3].T + correction[:3, 3])
+            moved = points @ correction[:3, :3].T + correction[:3, 3]
+            self._map.add_points(moved)
+            if self._gaussians is not None:
+                self._gaussians.insert(self._vgicp_cloud(moved))
 
     def update(self, frame: np.ndarray, T_map_frame: np.ndarray, predicted: np.ndarray | None = None) -> None:
         """Insert an accepted frame; ``predicted`` feeds KISS-ICP's adaptive threshold (model deviation)."""
         if predicted is not None:
             self._threshold._update_model_deviation(model_deviation=_rigid(np.linalg.inv(predicted) @ T_map_frame))
         self._map.update(frame, _rigid(T_map_frame))
+        if self._gaussians is not None:
+            self._gaussians.insert(self._vgicp_cloud(frame), _rigid(T_map_frame))

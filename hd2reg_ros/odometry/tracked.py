@@ -174,9 +174,9 @@ class TrackedOdometry(FrameTracker):
             gap = dt > c.track_gap_check_sec
             frame, source = self.map.downsample(cloud.xyz)
             predicted = T_last @ pred_rel
-            T, degenerate = self.map.register(source, predicted, sigma=tol.dev_m / 3.0 if gap else None)
+            T, degenerate = self.map.register(source, predicted, sigma=tol.dev_m / 3.0 if gap else None, frame=frame)
             if gap and not degenerate:
-                T, degenerate = self.map.register(source, T)
+                T, degenerate = self.map.register(source, T, frame=frame)
             result = RegistrationResult(invert(T_last) @ T, success=not degenerate,
                                         reason=f"tracking: {degenerate}" if degenerate else "")
             verdict = gate.judge(result, pred_rel, tol)
@@ -365,10 +365,10 @@ class TrackedOdometry(FrameTracker):
         if self.map.empty:
             return predicted, False
         tol = self.motion.tolerance(self.config.odometry, self._last[0], dt)
-        _, source = self.map.downsample(xyz)
-        T, why = self.map.register(source, predicted, sigma=tol.dev_m / 3.0)
+        frame, source = self.map.downsample(xyz)
+        T, why = self.map.register(source, predicted, sigma=tol.dev_m / 3.0, frame=frame)
         if not why:
-            T, why = self.map.register(source, T)
+            T, why = self.map.register(source, T, frame=frame)
         dev_m, dev_deg = deviation(invert(predicted) @ T, np.eye(4))
         if why or dev_m > tol.dev_m or dev_deg > tol.dev_deg:
             return predicted, False

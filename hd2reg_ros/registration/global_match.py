@@ -9,7 +9,7 @@ operation each; ``scripts/bench_registration.py --sweep`` measures both on the s
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
@@ -65,6 +65,9 @@ class GlobalMatch:
     fitness: float  # inlier fraction of the correspondences
     inliers: np.ndarray  # (I, 2) correspondence indices (into the keypoint arrays) consistent with T
     n_correspondences: int
+    # The next-best distinct hypotheses, refitted, most inliers first (numpy_ransac with hypotheses > 1): the
+    # registrar verifies them in turn when this one fails its checks.
+    alternatives: list["GlobalMatch"] = field(default_factory=list)
 
 
 def ransac_on_correspondences(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, distance: float,
@@ -97,11 +100,17 @@ def _required_iterations(inlier_ratio: float, sample: int, confidence: float) ->
 
 def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, distance: float,
                  ransac_n: int = 3, max_iterations: int = 50_000, confidence: float = 0.999, seed: int = 0,
-                 batch: int = 512, edge_ratio: float = 0.9) -> GlobalMatch:
+                 batch: int = 512, edge_ratio: float = 0.9, hypotheses: int = 1) -> GlobalMatch:
     """Vectorised correspondence RANSAC: ``batch`` minimal samples per round, each checked for consistent edge
     lengths (ratio >= ``edge_ratio``, as Open3D's checker), fitted by batched Kabsch and scored by its inlier count
     over all correspondences; adaptive stop at ``confidence``; the best hypothesis is refitted on its inliers (as
     the Open3D one is).
+
+    ``hypotheses`` > 1 also returns, in ``alternatives``, up to ``hypotheses - 1`` next-best hypotheses that are
+    distinct from the best and from each other (farther than ``2 * distance`` or ``DISTINCT_DEG`` apart), each
+    refitted: with few inliers (a narrow field of view turned away, a third of the view shared) the most
+    supported hypothesis is often a wrong one and the right one close behind it. The search itself (samples,
+    stop) is the same, so the best hypothesis is too.
 
     Args/returns as :func:`ransac_on_correspondences`; deterministic for a seed.
     """
@@ -113,6 +122,7 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
     Q = np.ascontiguousarray(tgt_pts[pairs[:, 1]], dtype=np.float64)
     d2 = distance * distance
     best_count, best_T, done, needed = -1, np.eye(4), 0, float(max_iterations)
+    pool: list[tuple[int, np.ndarray]] = []  # (inlier count, T) of each batch's best few (hypotheses > 1)
     i, j = np.triu_indices(ransac_n, 1)  # the sample's point pairs for the edge-length check
     while done < min(needed, max_iterations):
         b = int(min(batch, max_iterations - done))
@@ -135,10 +145,63 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
         res = np.einsum("bij,kj->bki", T[:, :3, :3], P) + T[:, None, :3, 3] - Q[None]
         counts = np.count_nonzero(np.einsum("bki,bki->bk", res, res) < d2, axis=1)
         top = int(np.argmax(counts))
+        if hypotheses > 1:
+            pool += _distinct_in_batch(T, counts, hypotheses, 2.0 * distance)
         if counts[top] > best_count:
             best_count, best_T = int(counts[top]), T[top]
             needed = _required_iterations(best_count / k, ransac_n, confidence)
-    return _refit(best_T, src_pts, tgt_pts, pairs, distance, ransac_n)
+    best = _refit(best_T, src_pts, tgt_pts, pairs, distance, ransac_n)
+    if hypotheses > 1:
+        best.alternatives = _alternatives(best.T_target_source, pool, hypotheses - 1, src_pts, tgt_pts, pairs,
+                                          distance, ransac_n)
+    return best
+
+
+DISTINCT_DEG = 5.0  # hypotheses closer than this (and 2x the inlier distance) are one hypothesis
+
+
+def _distinct_from(T: np.ndarray, U: np.ndarray, max_m: float) -> np.ndarray:
+    """(b,) whether each of the (b, 4, 4) transforms T differs from U by more than ``max_m`` or DISTINCT_DEG."""
+    R = np.einsum("ji,bjk->bik", U[:3, :3], T[:, :3, :3])  # U^-1 T, rotation part
+    moved = np.linalg.norm(np.einsum("ji,bj->bi", U[:3, :3], T[:, :3, 3] - U[:3, 3]), axis=1)
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return (moved > max_m) | (np.degrees(np.arccos(cos)) > DISTINCT_DEG)
+
+
+def _distinct_in_batch(T: np.ndarray, counts: np.ndarray, k: int, max_m: float) -> list[tuple[int, np.ndarray]]:
+    """A batch's up to ``k`` best hypotheses that are distinct from each other (greedy, most inliers first): a
+    batch holds many near copies of its best one."""
+    out: list[tuple[int, np.ndarray]] = []
+    alive = np.ones(len(T), dtype=bool)
+    order = np.argsort(-counts, kind="stable")
+    for _ in range(k):
+        left = order[alive[order]]
+        if not len(left):
+            break
+        top = int(left[0])
+        out.append((int(counts[top]), T[top]))
+        alive &= _distinct_from(T, T[top], max_m)
+    return out
+
+
+def _alternatives(best_T: np.ndarray, pool: list[tuple[int, np.ndarray]], count: int, src_pts: np.ndarray,
+                  tgt_pts: np.ndarray, pairs: np.ndarray, distance: float, ransac_n: int) -> list[GlobalMatch]:
+    """Up to ``count`` refitted hypotheses of ``pool`` (inlier count, T), most inliers first, distinct from
+    ``best_T`` and from each other."""
+    def distinct(T: np.ndarray, U: np.ndarray) -> bool:
+        return bool(_distinct_from(T[None], U, 2.0 * distance)[0])
+
+    kept: list[np.ndarray] = [best_T]
+    out: list[GlobalMatch] = []
+    for _, T in sorted(pool, key=lambda h: -h[0]):
+        if len(out) == count:
+            break
+        if all(distinct(T, U) for U in kept):
+            match = _refit(T, src_pts, tgt_pts, pairs, distance, ransac_n)
+            if all(distinct(match.T_target_source, U) for U in kept):
+                kept.append(match.T_target_source)
+                out.append(match)
+    return out
 
 
 def _inliers(T: np.ndarray, P: np.ndarray, Q: np.ndarray, distance: float) -> np.ndarray:

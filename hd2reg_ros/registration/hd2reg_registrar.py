@@ -213,23 +213,62 @@ class HD2RegRegistrar:
         kt = sample_by_score(ft["overlap"] * sal_t, c.keypoints, rng)
         pairs = descriptor_matches(fs["f_high"][ks], ft["f_high"][kt], mutual=c.mutual)
         timings["matching"] = (time.perf_counter() - t0) * 1e3
+        extra = {"hypotheses": c.hypotheses} if c.ransac == "numpy" else {}
         coarse = global_ransac(c.ransac, src[ks], tgt[kt], pairs, c.ransac_distance, ransac_n=3,
-                                           max_iterations=c.ransac_max_iterations, confidence=c.ransac_confidence,
-                                           seed=self.config.registration.seed)
+                               max_iterations=c.ransac_max_iterations, confidence=c.ransac_confidence,
+                               seed=self.config.registration.seed, **extra)
         timings["global"] = (time.perf_counter() - t0) * 1e3  # matching + RANSAC
         counts.update(keypoints_source=len(ks), keypoints_target=len(kt), coarse_matches=len(pairs),
                       coarse_inliers=len(coarse.inliers))
-        evidence = Evidence(backend=self.name, source_points=len(src), coarse_inliers=len(coarse.inliers),
-                            coarse_inlier_ratio=len(coarse.inliers) / len(pairs) if len(pairs) else 0.0)
+        if len(coarse.inliers) < c.min_coarse_inliers:
+            evidence = self._coarse_evidence(coarse, ks, kt, fs, ft, len(src), len(pairs))
+            return RegistrationResult.failure(
+                f"coarse stage has too little support ({len(coarse.inliers)} inliers < {c.min_coarse_inliers})",
+                fitness=coarse.fitness, counts=counts, timings_ms=timings, evidence=evidence.as_dict())
+        source_surface = source_surface or self.surface(src)
+        target_surface = target_surface or self.surface(tgt)
+        verify = (lambda match: self._verify(match, src, tgt, fs, ft, ks, kt, len(pairs), dict(counts),
+                                             dict(timings), initial_guess, source_surface, target_surface))
+        first = verify(coarse)
+        if first.success or not coarse.alternatives:
+            return first
+        # The most supported hypothesis failed its checks: the next distinct ones, each through the same local
+        # stage, refinement and acceptance; the accepted one with the largest structure overlap wins.
+        accepted = []
+        for rank, match in enumerate(coarse.alternatives, start=1):
+            if len(match.inliers) < c.min_coarse_inliers:
+                break  # most inliers first: the rest have fewer
+            result = verify(match)
+            result.counts["hypothesis"] = rank
+            if result.success:
+                accepted.append(result)
+        first.counts["hypotheses_tried"] = 1 + len(coarse.alternatives)
+        if not accepted:
+            return first
+        best = max(accepted, key=lambda r: r.evidence["structure_overlap"])
+        best.counts["hypotheses_tried"] = first.counts["hypotheses_tried"]
+        return best
+
+    @staticmethod
+    def _coarse_evidence(coarse, ks: np.ndarray, kt: np.ndarray, fs: dict, ft: dict, n_source: int,
+                         n_pairs: int) -> Evidence:
+        """The coarse stage's share of the acceptance evidence for one RANSAC hypothesis."""
+        evidence = Evidence(backend=HD2RegRegistrar.name, source_points=n_source,
+                            coarse_inliers=len(coarse.inliers),
+                            coarse_inlier_ratio=len(coarse.inliers) / n_pairs if n_pairs else 0.0)
         if len(coarse.inliers):
             i_s, i_t = ks[coarse.inliers[:, 0]], kt[coarse.inliers[:, 1]]
             evidence.inlier_overlap_score = float(np.mean(np.concatenate([fs["overlap"][i_s], ft["overlap"][i_t]])))
             evidence.inlier_saliency = float(np.mean(np.concatenate([fs["s_high"][i_s], ft["s_high"][i_t]])))
-        if len(coarse.inliers) < c.min_coarse_inliers:
-            return RegistrationResult.failure(
-                f"coarse stage has too little support ({len(coarse.inliers)} inliers < {c.min_coarse_inliers})",
-                fitness=coarse.fitness, counts=counts, timings_ms=timings, evidence=evidence.as_dict())
+        return evidence
 
+    def _verify(self, coarse, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict, ks: np.ndarray,
+                kt: np.ndarray, n_pairs: int, counts: dict, timings: dict, initial_guess: np.ndarray | None,
+                source_surface: Surface, target_surface: Surface) -> RegistrationResult:
+        """One coarse hypothesis through the local stage (F^L in local cells, weighted SVD), the refinement and
+        the checks (degeneracy, acceptance): the result, failed with its reason when a check fails."""
+        c = self.config.hd2reg
+        evidence = self._coarse_evidence(coarse, ks, kt, fs, ft, len(src), n_pairs)
         t0 = time.perf_counter()
         anchors = np.column_stack([ks[coarse.inliers[:, 0]], kt[coarse.inliers[:, 1]]])
         fine_pairs = local_cell_matches(src, tgt, fs["f_low"], ft["f_low"], anchors, coarse.T_target_source,
@@ -239,12 +278,10 @@ class HD2RegRegistrar:
         local = fine_alignment(src, tgt, fine_pairs, scores, coarse.T_target_source, c.fine_max_pairs,
                                c.min_fine_pairs, c.weighted_svd)
         T = local.T_target_source
-        timings["local"] = (time.perf_counter() - t0) * 1e3
-        counts.update(fine_matches=len(fine_pairs), fine_pairs_used=len(local.pairs),
-                      fine_fallback=int(local.used_fallback))
+        timings["local"] = timings.get("local", 0.0) + (time.perf_counter() - t0) * 1e3
+        counts.update(coarse_inliers=len(coarse.inliers), fine_matches=len(fine_pairs),
+                      fine_pairs_used=len(local.pairs), fine_fallback=int(local.used_fallback))
 
-        source_surface = source_surface or self.surface(src)
-        target_surface = target_surface or self.surface(tgt)
         tree = target_surface.tree
         if c.refine == "gicp":
             t0 = time.perf_counter()

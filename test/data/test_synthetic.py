@@ -100,6 +100,35 @@ def test_trajectory(rng: np.random.Generator) -> None:
         world.trajectory(500, rng)  # longer than the road
 
 
+@pytest.mark.parametrize("style", ["campus", "urban"])
+def test_handheld_trajectory_walks_the_road_looking_around(style: str) -> None:
+    frames = 300  # 30 s
+    world = SyntheticWorld(4, style=style, sensor="avia", length_m=SyntheticWorld.length_for_frames(frames))
+    poses, times_ns = world.trajectory(frames, np.random.default_rng([4, 1]), motion="handheld")
+    assert poses.shape == (frames, 4, 4) and all(is_rigid(T) for T in poses)
+    assert np.array_equal(times_ns, np.arange(frames) * 100_000_000)
+    step = np.diff(poses[:, :2, 3], axis=0)
+    speed = np.linalg.norm(step, axis=1) * 10.0
+    assert speed.min() > 0.7 and speed.max() < 1.9  # walking (the lateral wander adds a little)
+    along = np.degrees(np.arctan2(step[:, 1], step[:, 0]))
+    facing = np.degrees(np.arctan2(poses[:-1, 1, 0], poses[:-1, 0, 0]))
+    look = (facing - along + 180.0) % 360.0 - 180.0
+    assert np.abs(look).max() < 62.0 and np.abs(look).max() > 30.0  # looks around, never backwards
+    yaw_rate = np.abs(np.degrees(np.diff(np.unwrap(np.radians(facing))))) * 10.0
+    assert yaw_rate.max() > 45.0  # fast turns, as a hand-held capture has
+    tilt = np.degrees(np.arccos(poses[:, 2, 2]))
+    assert 2.0 < tilt.max() < 12.0
+    height = poses[:, 2, 3] - world.scene.ground_height(poses[:, :2, 3])
+    assert np.all(np.abs(height - 1.4) <= 0.03 + 1e-9)
+    # never inside the scene: the sensor keeps clear of every surface but the ground below it
+    clearance = world.scene.distance(poses[:, :3, 3])
+    assert clearance.min() > 0.5
+    again, _ = world.trajectory(frames, np.random.default_rng([4, 1]), motion="handheld")
+    np.testing.assert_array_equal(again, poses)
+    with pytest.raises(ValueError, match="motion"):
+        world.trajectory(5, np.random.default_rng(0), motion="drone")
+
+
 def test_flat_ground_and_pickle() -> None:
     flat = SyntheticWorld(5, style="suburban", sensor="vlp16", flat_ground=True, length_m=150.0)
     rolling = SyntheticWorld(5, style="suburban", sensor="vlp16", flat_ground=False, length_m=150.0)
@@ -116,3 +145,18 @@ def test_flat_ground_and_pickle() -> None:
     clone = pickle.loads(pickle.dumps(flat))  # rebuilt from its recipe, e.g. in a data-loader worker
     again, _ = clone.scan(poses[2], np.random.default_rng(2))
     assert np.array_equal(again, xyz)
+
+
+def test_synth_command_writes_a_hand_held_walk(tmp_path) -> None:
+    import json
+
+    from hd2reg_ros.cli import main
+    from hd2reg_ros.data.kitti import KittiSequence
+
+    assert main(["synth", str(tmp_path), "--frames", "5", "--seed", "984", "--sensor", "mid360", "--style", "campus",
+                 "--motion", "handheld", "--quiet"]) == 0
+    seq_dir = tmp_path / "sequences" / "00"
+    assert json.loads((seq_dir / "synthetic.json").read_text())["motion"] == "handheld"
+    poses = KittiSequence(seq_dir).poses_lidar
+    walked = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1) * 10.0
+    assert walked.max() < 2.0  # m/s: a walk, not a drive

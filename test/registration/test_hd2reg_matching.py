@@ -246,3 +246,27 @@ def test_registration_threads_reach_the_neighbour_searches_gicp_and_torch(pair, 
         assert seen["gicp"] == {1, os.cpu_count()}
     finally:
         torch.set_num_threads(threads_before)
+
+
+def test_when_the_most_supported_hypothesis_fails_a_distinct_next_one_is_verified(pair):
+    """Decoy descriptors: most matches agree with a wrong transform (the ground maps onto itself under any yaw),
+    fewer with the right one. One hypothesis: the wrong one fails the acceptance; with ``hd2reg.hypotheses`` the
+    right one behind it is verified and returned."""
+    src, tgt, T_gt = pair
+    rng = np.random.default_rng(3)
+    yaw = np.radians(100.0)
+    turn = np.array([[np.cos(yaw), -np.sin(yaw), 0, 4.0], [np.sin(yaw), np.cos(yaw), 0, -3.0], [0, 0, 1, 0],
+                     [0, 0, 0, 1.0]])
+    T_wrong = T_gt @ turn
+    fs, ft = oracle_outputs(src, tgt, T_gt, rng, outlier_fraction=0.9)
+    d, j = cKDTree(tgt).query(transform_points(T_wrong, src))
+    decoy = d < 0.4  # within the RANSAC distance of a target point under the wrong transform
+    for key in ("f_low", "f_high"):
+        fs[key][decoy] = ft[key][j[decoy]]
+    one = matcher(hypotheses=1, keypoints=5000).register_features(src, tgt, fs, ft)
+    assert not one.success and "acceptance" in one.reason, one.reason
+    assert rre_deg(one.T_target_source, T_gt) > 5.0 or rte_m(one.T_target_source, T_gt) > 2.0  # the decoy won
+    many = matcher(hypotheses=5, keypoints=5000).register_features(src, tgt, fs, ft)
+    assert many.success, many.reason
+    assert rre_deg(many.T_target_source, T_gt) < 0.1 and rte_m(many.T_target_source, T_gt) < 0.05
+    assert many.counts["hypothesis"] >= 1 and many.counts["hypotheses_tried"] >= 2

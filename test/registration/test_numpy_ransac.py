@@ -58,3 +58,22 @@ def test_deterministic_and_degenerate_inputs():
     assert len(same.inliers) <= 1
     with pytest.raises(ValueError, match="RANSAC method"):
         global_ransac("magic", src, tgt, pairs, 0.6)
+
+
+def test_alternatives_are_distinct_sorted_and_leave_the_best_unchanged():
+    rng = np.random.default_rng(5)
+    src = rng.uniform(-10, 10, size=(300, 3))
+    T_a, T_b = random_transform(rng, 20.0, 3.0), random_transform(rng, 20.0, 3.0)
+    # two consistent groups: 120 correspondences agree with T_a, 60 with T_b, the rest are outliers
+    tgt = rng.uniform(-10, 10, size=(300, 3))
+    tgt[:120] = transform_points(T_a, src[:120])
+    tgt[120:180] = transform_points(T_b, src[120:180])
+    pairs = np.column_stack([np.arange(300), np.arange(300)])
+    one = numpy_ransac(src, tgt, pairs, 0.3, seed=1)
+    many = numpy_ransac(src, tgt, pairs, 0.3, seed=1, hypotheses=4)
+    np.testing.assert_array_equal(one.T_target_source, many.T_target_source)
+    assert one.alternatives == [] and 1 <= len(many.alternatives) <= 3
+    assert rte_m(many.T_target_source, T_a) < 0.01
+    assert rte_m(many.alternatives[0].T_target_source, T_b) < 0.01
+    sizes = [len(m.inliers) for m in [many, *many.alternatives]]
+    assert sizes == sorted(sizes, reverse=True)

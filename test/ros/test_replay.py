@@ -48,3 +48,34 @@ def test_replay_refuses_a_kitti_folder(tmp_path, capsys):
     assert main(["synth", str(tmp_path / "kitti"), "--frames", "2", "--sensor", "vlp16", "--quiet"]) == 0
     assert main(["replay", str(tmp_path / "kitti" / "sequences" / "00"), "--out", str(tmp_path / "o")]) == 2
     assert "replay needs a bag" in capsys.readouterr().err
+
+
+def test_replay_carries_point_times_over_dds_to_the_deskew(tmp_path, ros_env, capsys):
+    """A motion-distorted bag (PointCloud2 field ``t``) through a spawned node with ``preprocess.deskew: on``:
+    every cloud is answered (a cloud whose times were lost on the way is rejected under ``on``), and the poses
+    are the offline deskewed ones, not the uncorrected ones. No keyframe check (``off``): its FPFH + RANSAC answer
+    varies by millimetres from run to run, and run beside the tracking (``async``) whether it lands before the last
+    frame depends on the machine's timing; the tracking itself is deterministic."""
+    frames = 8
+    assert main(["synth", str(tmp_path / "kitti"), "--frames", str(frames), "--sensor", "vlp32", "--seed", "5",
+                 "--motion-distortion", "--speed", "15", "--quiet"]) == 0
+    bag = tmp_path / "bag"
+    assert main(["bag", str(tmp_path / "kitti" / "sequences" / "00"), str(bag)]) == 0
+    params = tmp_path / "params.yaml"
+    params.write_text("register_node:\n  ros__parameters:\n    preprocess:\n      deskew: 'on'\n"
+                      "    odometry:\n      keyframe_check: 'off'\n")
+    offline = {}
+    for mode in ("on", "off"):
+        assert main(["odometry", str(bag), "--out", str(tmp_path / mode), "--backend", "fpfh", "--deskew", mode,
+                     "--config", str(params), "--quiet"]) == 0
+        offline[mode] = read_tum_poses(tmp_path / mode / "poses_tum.txt")[1]
+    capsys.readouterr()
+    out = tmp_path / "replay"
+    assert main(["replay", str(bag), "--out", str(out), "--as-fast-as-processed", "--spawn-node",
+                 "--backend", "fpfh", "--params-file", str(params)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["clouds_sent"] == metrics["odometry_received"] == frames
+    p_replay = read_tum_poses(out / "poses_tum.txt")[1]
+    np.testing.assert_allclose(p_replay[:, :3, 3], offline["on"][:, :3, 3], atol=2e-3)
+    # deskew changed the trajectory by far more than the replay's tolerance (1.5 m of travel per sweep)
+    assert np.abs(offline["on"][:, :3, 3] - offline["off"][:, :3, 3]).max() > 0.02

@@ -1,4 +1,5 @@
-"""Road centrelines and vehicle trajectories for the synthetic world.
+"""Road centrelines and the sensor's trajectories through the synthetic world: a vehicle's drive and a person's
+walk with a hand-held sensor.
 
 World frame: x, y horizontal, z up. The vehicle's LiDAR frame: x forward, y left, z up.
 """
@@ -118,15 +119,7 @@ def vehicle_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generato
     if frames < 1:
         raise ValueError("frames must be >= 1")
     path = Polyline(path_xy)
-    t = np.arange(frames) / rate_hz
-    knot_t = np.arange(0.0, t[-1] + 8.0, 4.0)
-    speed = PchipInterpolator(knot_t, rng.uniform(*speed_range, size=len(knot_t)))(t)  # pchip: no overshoot
-    travelled = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
-    room = path.length - 2.0 * end_margin_m - travelled[-1]
-    if room < 0:
-        raise ValueError(f"road of {path.length:.0f} m is too short for a {travelled[-1]:.0f} m drive "
-                         f"with {end_margin_m:.0f} m margins")
-    s = end_margin_m + rng.uniform(0.0, room) + travelled
+    t, s = _along_path(path, frames, rate_hz, rng, speed_range, 4.0, end_margin_m, "drive")
 
     wander_phase = rng.uniform(0.0, 2.0 * np.pi, size=2)
     wander_period = rng.uniform(60.0, 150.0, size=2)
@@ -160,5 +153,66 @@ def vehicle_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generato
     poses[:, :3, :3] = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()
     poses[:, :2, 3] = xy
     poses[:, 2, 3] = z + sensor_height
+    times_ns = np.round(np.arange(frames) * (1e9 / rate_hz)).astype(np.int64)
+    return poses, times_ns
+
+
+def _along_path(path: Polyline, frames: int, rate_hz: float, rng: np.random.Generator,
+                speed_range: tuple[float, float], knot_every_s: float, end_margin_m: float,
+                what: str) -> tuple[np.ndarray, np.ndarray]:
+    """(times t (N,) s, arc lengths s (N,)) of a motion along the path whose speed varies smoothly inside
+    ``speed_range`` (a monotone spline through a random speed every ``knot_every_s``: pchip, no overshoot), its
+    start drawn so that the whole motion stays ``end_margin_m`` away from both ends of the path."""
+    t = np.arange(frames) / rate_hz
+    knot_t = np.arange(0.0, t[-1] + 2.0 * knot_every_s, knot_every_s)
+    speed = PchipInterpolator(knot_t, rng.uniform(*speed_range, size=len(knot_t)))(t)
+    travelled = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
+    room = path.length - 2.0 * end_margin_m - travelled[-1]
+    if room < 0:
+        raise ValueError(f"road of {path.length:.0f} m is too short for a {travelled[-1]:.0f} m {what} "
+                         f"with {end_margin_m:.0f} m margins")
+    return t, end_margin_m + rng.uniform(0.0, room) + travelled
+
+
+def handheld_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generator,
+                        height_fn: HeightFn | None = None, rate_hz: float = 10.0,
+                        speed_range: tuple[float, float] = (0.8, 1.8), sensor_height: float = 1.4,
+                        lateral: float = -1.0, end_margin_m: float = 40.0, max_look_deg: float = 60.0,
+                        look_interval_s: tuple[float, float] = (0.8, 2.5), max_tilt_deg: float = 8.0,
+                        bob_m: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """LiDAR poses of a person walking along the road with the sensor in hand, at ``rate_hz``.
+
+    The walker keeps ``lateral`` metres left of the centreline (negative = right; -1 m is inside the road of every
+    style, away from the parked cars and the kerb) at a walking speed varying smoothly in ``speed_range``. Unlike a
+    vehicle the sensor does not point along the path: the person looks around, the heading offset from the path
+    jumping to a new value in +-``max_look_deg`` every ``look_interval_s`` (a monotone spline between them, so the
+    turns are fast, up to ~100 deg/s, and never overshoot), the hand sways the sensor in pitch and roll by up to
+    ``max_tilt_deg`` (periods 0.6-3 s), and the steps bob it by ``bob_m`` at ~1.8 Hz. Height: the ground plus
+    ``sensor_height``; the tilt does not follow the ground slope (a hand levels itself on a slope).
+
+    Returns:
+        poses (N, 4, 4) float64 T_world_lidar, times_ns (N,) int64 starting at 0.
+    """
+    if frames < 1:
+        raise ValueError("frames must be >= 1")
+    path = Polyline(path_xy)
+    t, s = _along_path(path, frames, rate_hz, rng, speed_range, 3.0, end_margin_m, "walk")
+    xy = path.offset(s, np.full(frames, lateral) + _smooth_noise(rng, t, 0.2, (5.0, 15.0)))
+
+    n_looks = int(t[-1] / look_interval_s[0]) + 2  # enough look changes to cover the walk
+    look_t = np.concatenate([[0.0], np.cumsum(rng.uniform(*look_interval_s, size=n_looks))])
+    look = rng.uniform(-1.0, 1.0, size=len(look_t)) * np.radians(max_look_deg)
+    look[0] *= 0.5  # start roughly along the path
+    yaw = path.heading(s) + PchipInterpolator(look_t, look)(t)
+    tilt = np.radians(max_tilt_deg)
+    pitch = _smooth_noise(rng, t, tilt, (0.6, 3.0), terms=3)
+    roll = _smooth_noise(rng, t, tilt, (0.6, 3.0), terms=3)
+    step_hz = rng.uniform(1.6, 2.0)
+    bob = bob_m * np.sin(2.0 * np.pi * step_hz * t + rng.uniform(0.0, 2.0 * np.pi))
+
+    poses = np.tile(np.eye(4), (frames, 1, 1))
+    poses[:, :3, :3] = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()
+    poses[:, :2, 3] = xy
+    poses[:, 2, 3] = (np.zeros(frames) if height_fn is None else height_fn(xy)) + sensor_height + bob
     times_ns = np.round(np.arange(frames) * (1e9 / rate_hz)).astype(np.int64)
     return poses, times_ns

@@ -30,7 +30,7 @@ from ...geometry.twist import exp_rt, sweep_twists
 from ..kitti import KittiSequence, write_kitti_sequence
 from .scene import Scene, build_scene
 from .sensor import SensorModel, get_sensor
-from .trajectory import road_centreline, vehicle_trajectory
+from .trajectory import handheld_trajectory, road_centreline, vehicle_trajectory
 
 METADATA_FILE = "synthetic.json"
 """Written beside calib.txt by :func:`generate_sequence`."""
@@ -72,13 +72,22 @@ class SyntheticWorld:
         return float(np.ceil((frames - 1) / rate_hz * top + 2.0 * _END_MARGIN_M + 10.0))
 
     def trajectory(self, frames: int, rng: np.random.Generator, rate_hz: float = 10.0,
-                   speed: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """A drive along the road: poses (N, 4, 4) T_world_lidar and times_ns (N,) int64 from 0.
+                   speed: float | None = None, motion: str = "vehicle") -> tuple[np.ndarray, np.ndarray]:
+        """The sensor's motion along the road: poses (N, 4, 4) T_world_lidar and times_ns (N,) int64 from 0.
 
-        Speed 5-15 m/s varying smoothly, or a constant ``speed`` [m/s] (a fast vehicle: 15 m/s is the motion
-        distortion benchmark's); right lane, ground-following pitch/roll (:func:`.trajectory.vehicle_trajectory`).
-        The same number of random draws either way, so the drive's other choices do not depend on ``speed``.
+        ``motion='vehicle'``: a drive, speed 5-15 m/s varying smoothly, or a constant ``speed`` [m/s] (a fast
+        vehicle: 15 m/s is the motion distortion benchmark's); right lane, ground-following pitch/roll
+        (:func:`.trajectory.vehicle_trajectory`). The same number of random draws either way, so the drive's other
+        choices do not depend on ``speed``. ``motion='handheld'``: a walk at 0.8-1.8 m/s (or ``speed``) with the
+        sensor in hand, looking around by up to +-60 deg in fast turns and swaying by up to 8 deg
+        (:func:`.trajectory.handheld_trajectory`).
         """
+        if motion == "handheld":
+            walk = (0.8, 1.8) if speed is None else (float(speed), float(speed))
+            return handheld_trajectory(self.path_xy, frames, rng, self.scene.ground.height, rate_hz=rate_hz,
+                                       speed_range=walk, end_margin_m=_END_MARGIN_M)
+        if motion != "vehicle":
+            raise ValueError(f"motion must be 'vehicle' or 'handheld', got {motion!r}")
         speed_range = (5.0, _MAX_SPEED) if speed is None else (float(speed), float(speed))
         return vehicle_trajectory(self.path_xy, frames, rng, self.scene.ground.height, self.scene.ground.gradient,
                                   rate_hz=rate_hz, speed_range=speed_range,
@@ -141,7 +150,7 @@ def point_poses(seq_dir: str | Path, i: int, point_times_ns: np.ndarray) -> np.n
 def generate_sequence(out_root: str | Path, frames: int = 100, seed: int = 0, sequence: str = "00",
                       sensor: str | SensorModel = "hdl64", style: str = "urban", flat_ground: bool = False,
                       progress: bool = True, length_m: float | None = None, motion_distortion: bool = False,
-                      speed: float | None = None) -> Path:
+                      speed: float | None = None, motion: str = "vehicle") -> Path:
     """Generate a drive and write it as KITTI sequence ``out_root/sequences/<sequence>``; returns that folder.
 
     Poses are written relative to the first scan (KITTI convention: P_0 = I); ``synthetic.json`` records the
@@ -154,7 +163,9 @@ def generate_sequence(out_root: str | Path, frames: int = 100, seed: int = 0, se
         progress: show a tqdm bar on stderr.
         motion_distortion: record each sweep while the sensor moves (module docstring); adds
             ``point_times/%06d.bin`` and ``motion_distortion``, ``stamp``, ``sweep_twists`` to ``synthetic.json``.
-        speed: constant speed [m/s] (0 < speed <= 40) instead of the default smooth 5-15 m/s.
+        speed: constant speed [m/s] (0 < speed <= 40) instead of the default smooth 5-15 m/s (walk: 0.8-1.8).
+        motion: ``'vehicle'`` (a drive) or ``'handheld'`` (a walk with the sensor in hand, fast turns; with a
+            Livox-style sensor the hand-held capture its users make).
     """
     if speed is not None and not 0.0 < speed <= 40.0:
         raise ValueError(f"speed must be in (0, 40] m/s, got {speed}")
@@ -162,7 +173,7 @@ def generate_sequence(out_root: str | Path, frames: int = 100, seed: int = 0, se
         length_m = SyntheticWorld.length_for_frames(frames, speed=speed)
     world = SyntheticWorld(seed, style=style, sensor=sensor, flat_ground=flat_ground, length_m=length_m)
     rng = np.random.default_rng([int(seed), 1])  # drive + sensor stream
-    poses_world, times_ns = world.trajectory(frames, rng, speed=speed)
+    poses_world, times_ns = world.trajectory(frames, rng, speed=speed, motion=motion)
     T_world_lidar0 = poses_world[0]
     poses_rel = invert(T_world_lidar0) @ poses_world
     poses_rel[0] = np.eye(4)  # exactly, not to round-off
@@ -181,6 +192,8 @@ def generate_sequence(out_root: str | Path, frames: int = 100, seed: int = 0, se
             "T_world_lidar0": T_world_lidar0.tolist()}
     if speed is not None:
         meta["speed_mps"] = float(speed)
+    if motion != "vehicle":
+        meta["motion"] = motion
     if twists is not None:
         meta.update({"motion_distortion": True, "stamp": "sweep start", "sweep_twists": twists.tolist()})
     (seq_dir / METADATA_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n", encoding="utf-8")
