@@ -7,6 +7,11 @@ The stages after the network are exposed as ``register_features`` so they can be
 HD2Reg is global: an initial guess (the odometry's motion prior) never steers the matching. With
 ``hd2reg.refine: gicp`` and a guess given, a result that departs from the guess is cross-checked: GICP also runs
 from the guess and the better-supported of the two (overlap fraction, then RMSE) is kept.
+
+When the most supported coarse hypothesis fails the checks (degeneracy, acceptance), up to ``hd2reg.hypotheses -
+1`` next distinct RANSAC hypotheses go through the same local stage, refinement and checks, and the accepted one
+with the largest structure overlap is returned (``counts['hypothesis']``: its rank); the timings of a result are
+its own hypothesis's.
 """
 
 from __future__ import annotations

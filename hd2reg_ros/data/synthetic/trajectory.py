@@ -116,10 +116,7 @@ def vehicle_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generato
     Returns:
         poses (N, 4, 4) float64 T_world_lidar, times_ns (N,) int64 starting at 0.
     """
-    if frames < 1:
-        raise ValueError("frames must be >= 1")
-    path = Polyline(path_xy)
-    t, s = _along_path(path, frames, rate_hz, rng, speed_range, 4.0, end_margin_m, "drive")
+    path, t, s = _along_path(path_xy, frames, rate_hz, rng, speed_range, 4.0, end_margin_m, "drive")
 
     wander_phase = rng.uniform(0.0, 2.0 * np.pi, size=2)
     wander_period = rng.uniform(60.0, 150.0, size=2)
@@ -157,12 +154,15 @@ def vehicle_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generato
     return poses, times_ns
 
 
-def _along_path(path: Polyline, frames: int, rate_hz: float, rng: np.random.Generator,
+def _along_path(path_xy: np.ndarray, frames: int, rate_hz: float, rng: np.random.Generator,
                 speed_range: tuple[float, float], knot_every_s: float, end_margin_m: float,
-                what: str) -> tuple[np.ndarray, np.ndarray]:
-    """(times t (N,) s, arc lengths s (N,)) of a motion along the path whose speed varies smoothly inside
-    ``speed_range`` (a monotone spline through a random speed every ``knot_every_s``: pchip, no overshoot), its
-    start drawn so that the whole motion stays ``end_margin_m`` away from both ends of the path."""
+                what: str) -> tuple[Polyline, np.ndarray, np.ndarray]:
+    """(the path, times t (N,) s, arc lengths s (N,)) of a motion of ``frames`` frames along the (M, 2) path whose
+    speed varies smoothly inside ``speed_range`` (a monotone spline through a random speed every ``knot_every_s``:
+    pchip, no overshoot), its start drawn so that the whole motion stays ``end_margin_m`` away from both ends."""
+    if frames < 1:
+        raise ValueError("frames must be >= 1")
+    path = Polyline(path_xy)
     t = np.arange(frames) / rate_hz
     knot_t = np.arange(0.0, t[-1] + 2.0 * knot_every_s, knot_every_s)
     speed = PchipInterpolator(knot_t, rng.uniform(*speed_range, size=len(knot_t)))(t)
@@ -171,7 +171,7 @@ def _along_path(path: Polyline, frames: int, rate_hz: float, rng: np.random.Gene
     if room < 0:
         raise ValueError(f"road of {path.length:.0f} m is too short for a {travelled[-1]:.0f} m {what} "
                          f"with {end_margin_m:.0f} m margins")
-    return t, end_margin_m + rng.uniform(0.0, room) + travelled
+    return path, t, end_margin_m + rng.uniform(0.0, room) + travelled
 
 
 def handheld_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generator,
@@ -186,17 +186,14 @@ def handheld_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generat
     style, away from the parked cars and the kerb) at a walking speed varying smoothly in ``speed_range``. Unlike a
     vehicle the sensor does not point along the path: the person looks around, the heading offset from the path
     jumping to a new value in +-``max_look_deg`` every ``look_interval_s`` (a monotone spline between them, so the
-    turns are fast, up to ~100 deg/s, and never overshoot), the hand sways the sensor in pitch and roll by up to
+    turns are fast, well over 100 deg/s, and never overshoot), the hand sways the sensor in pitch and roll by up to
     ``max_tilt_deg`` (periods 0.6-3 s), and the steps bob it by ``bob_m`` at ~1.8 Hz. Height: the ground plus
     ``sensor_height``; the tilt does not follow the ground slope (a hand levels itself on a slope).
 
     Returns:
         poses (N, 4, 4) float64 T_world_lidar, times_ns (N,) int64 starting at 0.
     """
-    if frames < 1:
-        raise ValueError("frames must be >= 1")
-    path = Polyline(path_xy)
-    t, s = _along_path(path, frames, rate_hz, rng, speed_range, 3.0, end_margin_m, "walk")
+    path, t, s = _along_path(path_xy, frames, rate_hz, rng, speed_range, 3.0, end_margin_m, "walk")
     xy = path.offset(s, np.full(frames, lateral) + _smooth_noise(rng, t, 0.2, (5.0, 15.0)))
 
     n_looks = int(t[-1] / look_interval_s[0]) + 2  # enough look changes to cover the walk
