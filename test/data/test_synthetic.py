@@ -115,7 +115,7 @@ def test_handheld_trajectory_walks_the_road_looking_around(style: str) -> None:
     look = (facing - along + 180.0) % 360.0 - 180.0
     assert np.abs(look).max() < 62.0 and np.abs(look).max() > 30.0  # looks around, never backwards
     yaw_rate = np.abs(np.degrees(np.diff(np.unwrap(np.radians(facing))))) * 10.0
-    assert yaw_rate.max() > 45.0  # fast turns, as a hand-held capture has
+    assert yaw_rate.max() > 100.0  # fast turns, as a hand-held capture has
     tilt = np.degrees(np.arccos(poses[:, 2, 2]))
     assert 2.0 < tilt.max() < 12.0
     height = poses[:, 2, 3] - world.scene.ground_height(poses[:, :2, 3])
