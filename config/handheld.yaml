@@ -3,8 +3,11 @@
 # around turns the sensor at 100-200 deg/s and accelerates the turn by hundreds of deg/s^2, so under the vehicle
 # bounds most frames of a walk are "large corrections" that wait for the registrar's cross-check. And a turned
 # hand makes consecutive scans sample the surfaces at different places, which biases the local map's
-# point-to-point ICP (a few cm per frame on Livox-style scans): VGICP refines it (odometry.track_refine).
-# Measured: scripts/bench_handheld.py, docs/HANDHELD.md. Only these keys change; the rest are the defaults.
+# point-to-point ICP (a few cm per frame on Livox-style scans): VGICP refines it (odometry.track_refine). A hand's
+# turn also changes its rate by tens of deg/s from one sweep to the next, faster than the motion model's velocity
+# follows: sweeps with per-point times are deskewed again with their own twist, measured from their two halves on
+# the local map (odometry.deskew_refine; docs/HANDHELD_DISTORTED.md).
+# Measured: scripts/bench_handheld.py, docs/HANDHELD.md and docs/HANDHELD_DISTORTED.md. Only these keys change; the rest are the defaults.
 #   hd2reg odometry BAG --out OUT --config config/handheld.yaml [--checkpoint livox]
 #   ros2 run hd2reg_ros register_node --ros-args --params-file config/handheld.yaml
 register_node:
@@ -15,3 +18,4 @@ register_node:
       max_accel_mps2: 8.0
       max_speed_mps: 5.0
       track_refine: vgicp
+      deskew_refine: split

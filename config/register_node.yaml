@@ -73,6 +73,7 @@ register_node:
       step: 1
       track_voxel_m: 1.0
       track_refine: none
+      deskew_refine: none
       track_max_points_per_voxel: 20
       track_gap_check_sec: 0.3
       track_max_gap_sec: 1.5

@@ -83,6 +83,12 @@ class OdometryConfig(_Section):
                                                                         "map by VGICP onto a Gaussian voxel map "
                                                                         "beside it (hand-held and Livox-style "
                                                                         "scans: config/handheld.yaml) or not")
+    deskew_refine: Literal["none", "split"] = Field("none", description="tracked, sweeps with per-point times: "
+                                                                        "measure each sweep's own twist from its "
+                                                                        "earlier and later halves on the local "
+                                                                        "map and deskew it again (hand-held "
+                                                                        "turns: config/handheld.yaml) or keep the "
+                                                                        "motion model's")
     track_max_points_per_voxel: int = Field(20, ge=1, description="tracked: points kept per map voxel (bounds "
                                                                   "the map with preprocess.max_range)")
     track_gap_check_sec: float = Field(0.3, gt=0.0, description="tracked: a frame later than this after the "

@@ -10,6 +10,7 @@ benchmarks (980-983 ``bench_sensors.py``, 990-995 ``hd2reg benchmark``); the sty
 
     .venv/bin/python scripts/bench_handheld.py [--sensors avia mid360 vlp16] [--seeds 984 985 986]
         [--frames 200] [--motion-distortion] [--checkpoint P] [--work results/handheld]
+        [--methods config/handheld.yaml ...] [--before results/x.json --before-label L]
         [--json results/handheld.json] [--md docs/HANDHELD.md]
 
 Per run: KITTI-devkit drift over the walk's segments, ATE, mean per-frame RPE, "bad" steps (published as measured
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hd2reg_ros.eval.report_files import add_report_arguments, measure_or_load, write_page
+from hd2reg_ros.eval.report_files import add_report_arguments, measure_or_load, read_json, write_page
 
 ROOT = Path(__file__).resolve().parents[1]
 STYLES = {984: "campus", 985: "urban", 986: "suburban", 987: "campus"}
@@ -96,6 +97,8 @@ def run(args) -> dict:
         seq = KittiSequence(sequence(work, sensor, seed, args.frames, args.motion_distortion))
         methods = {name: (lambda c=c: run_ours(seq, c, registrar)) for name, c in configs.items()}
         methods["KISS-ICP"] = lambda: run_kiss(seq)
+        if args.methods:
+            methods = {name: fn for name, fn in methods.items() if name in args.methods}
         for name, fn in methods.items():
             r = fn()
             gt = invert(seq.poses_lidar[r["used"][0]]) @ seq.poses_lidar[r["used"]]
@@ -109,6 +112,14 @@ def run(args) -> dict:
             out["rows"].append(row)
             print(json.dumps(row), flush=True)
     return out
+
+
+def with_before(out: dict, before: dict | None, label: str) -> dict:
+    """``out`` with the rows of an earlier run (``--before``) added, their method named with ``label``."""
+    if not before:
+        return out
+    rows = [{**r, "method": f"{r['method']}, {label}"} for r in before["rows"]]
+    return {**out, "rows": sorted(out["rows"] + rows, key=lambda r: (r["sensor"], r["seed"]))}
 
 
 def markdown(out: dict, command: str) -> str:
@@ -153,10 +164,14 @@ def main() -> None:
     p.add_argument("--checkpoint", default="", help="HD2Reg model (default: the shipped one)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of both configurations")
     p.add_argument("--work", default="results/handheld")
+    p.add_argument("--methods", nargs="*", default=[], help="run only these methods (names as in the table)")
+    p.add_argument("--before", default="", help="an earlier --json on the same walks whose rows join the table")
+    p.add_argument("--before-label", default="before", help="what --before measured")
     add_report_arguments(p, "docs/HANDHELD.md")
     args = p.parse_args()
     out = measure_or_load(args, run)
-    write_page(args, "scripts/bench_handheld.py", lambda command: markdown(out, command))
+    page = with_before(out, read_json(args.before), args.before_label)
+    write_page(args, "scripts/bench_handheld.py", lambda command: markdown(page, command))
 
 
 if __name__ == "__main__":

@@ -30,7 +30,9 @@ The deskew (:mod:`.deskew`) uses ``deskew_twist``, the twist smoothed over time 
 ``dt``: ``1 - exp(-dt / DESKEW_SMOOTHING_S)``, about one half at 10 Hz), not the last one: a deskew with the last
 frame's velocity closes a loop (its velocity error bends the next sweep, whose registration errs the other way)
 that on the 15 m/s benchmark drive oscillated frame to frame and grew until tracking failed (roll rate +-1 -> +-9
-deg/s within 40 frames, 39 of 200 frames off the tracking path); smoothed, the loop gain is below one.
+deg/s within 40 frames, 39 of 200 frames off the tracking path); smoothed, the loop gain is below one. A sweep
+whose own twist was measured on the map (``observe_sweep``, :mod:`.sweep_twist`) sets both twists unsmoothed:
+that measurement does not pass through the pose it deskews.
 """
 
 from __future__ import annotations
@@ -122,6 +124,16 @@ class MotionModel:
         else:
             weight = 1.0 - np.exp(-dt / DESKEW_SMOOTHING_S)
             self.deskew_twist = weight * self.twist + (1.0 - weight) * self.deskew_twist
+
+    def observe_sweep(self, twist: np.ndarray, stamp_ns: int, sweep_s: float) -> None:
+        """A sweep's own twist (measured over the ``sweep_s`` after its stamp, :mod:`.sweep_twist`) becomes the
+        twist: it spans the interval the next frame is predicted over, where the motion between the last two
+        stamps lags it by one sweep (a hand's turn changes its rate by tens of deg/s in that time). Unsmoothed for
+        the deskew too: it is measured on the sweep itself, not through the pose it deskews."""
+        self.twist = np.asarray(twist, dtype=np.float64).copy()
+        self.t_ref_ns = int(stamp_ns + 0.5 * sweep_s * 1e9)
+        self.interval_s = float(sweep_s)
+        self.deskew_twist = self.twist.copy()
 
     def twist_of(self, T_motion: np.ndarray, dt: float) -> np.ndarray:
         return se3_log(T_motion) / dt

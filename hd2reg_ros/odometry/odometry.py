@@ -50,6 +50,7 @@ from ..registration.result import RegistrationResult
 from . import gate
 from .deskew import Deskew
 from .motion_model import MotionModel, deviation
+from .sweep_twist import Sweep
 
 
 class PreparedRegistrar(Protocol):
@@ -128,8 +129,12 @@ class FrameTracker(ABC):
         if self._last_stamp is not None and stamp_ns <= self._last_stamp:
             return OdometryStep(stamp_ns, REJECTED, None, None,
                                 f"stamp {stamp_ns} not after the previous frame's {self._last_stamp}")
+        self._sweep = None
         try:
-            used = self.deskewer.apply(self.config.preprocess.deskew, xyz, point_times_ns, self.motion.deskew_twist)
+            twist = self.motion.deskew_twist
+            used = self.deskewer.apply(self.config.preprocess.deskew, xyz, point_times_ns, twist)
+            if used is not xyz:  # deskewed: kept for odometry.deskew_refine (the tracked strategy)
+                self._sweep = Sweep(np.asarray(xyz, dtype=np.float64), np.asarray(point_times_ns), twist.copy())
             # Times but no velocity yet: kept, so that the first motion's velocity can deskew it (``_late``).
             self._waiting = (xyz, point_times_ns) if self.deskewer.waiting else None
             cloud = clean_cloud(used, self.config.preprocess, self._rng)

@@ -1,8 +1,9 @@
 """The ``tracked`` strategy: local-map tracking at sensor rate, the registrar (HD2Reg) as its global stage.
 
 ``TrackedOdometry(registrar, config).add(stamp_ns, xyz, point_times_ns=None) -> OdometryStep``, the same interface
-(a cloud with per-point times deskewed first, :mod:`.deskew`) and statuses as the
-``every_frame`` :class:`~.odometry.Odometry`; ``OdometryStep.path`` says which path produced the pose:
+(a cloud with per-point times deskewed first, :mod:`.deskew`; with ``odometry.deskew_refine: split`` a tracked
+sweep is deskewed again with its own twist, which then predicts the next frame, :mod:`.sweep_twist`) and statuses
+as the ``every_frame`` :class:`~.odometry.Odometry`; ``OdometryStep.path`` says which path produced the pose:
 
 - ``track``: ICP of the frame against the local map (:mod:`.local_map`) from the motion model's prediction,
   accepted by the same gate as every result (:func:`.gate.judge`: absolute limits and the tolerance around the
@@ -56,6 +57,7 @@ from .deskew import Deskew
 from .local_map import LocalMap, first_motion
 from .motion_model import MotionModel, deviation
 from .odometry import BRIDGED, INIT, LOST, OK, FrameTracker, OdometryStep, PreparedRegistrar
+from .sweep_twist import refine_sweep
 
 TRACK, REGISTER, PREDICT = "track", "register", "predict"
 
@@ -110,7 +112,8 @@ class TrackedOdometry(FrameTracker):
         self._note = ""  # what a finished keyframe check did, told in the next step's reason
         self._rng = np.random.default_rng(self.config.registration.seed)
         self.counters = {"frames": 0, "tracked": 0, "tracking_rejected": 0, "registrar_calls": 0, "keyframes": 0,
-                         "keyframe_checks": 0, "keyframe_disagreements": 0, "keyframe_check_failures": 0}
+                         "keyframe_checks": 0, "keyframe_disagreements": 0, "keyframe_check_failures": 0,
+                         "sweep_twist_measured": 0, "sweep_twist_kept": 0}
 
     def reseed(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
@@ -177,6 +180,14 @@ class TrackedOdometry(FrameTracker):
             T, degenerate = self.map.register(source, predicted, sigma=tol.dev_m / 3.0 if gap else None, frame=frame)
             if gap and not degenerate:
                 T, degenerate = self.map.register(source, T, frame=frame)
+            refined = None
+            if not degenerate and c.deskew_refine == "split" and self._sweep is not None:
+                refined = refine_sweep(self.map, self._sweep, T, self.config, self._rng)
+                if refined is None:
+                    self.counters["sweep_twist_kept"] += 1
+                else:
+                    self.counters["sweep_twist_measured"] += 1
+                    T, frame, cloud = refined.T, refined.frame, replace(cloud, xyz=refined.xyz)
             result = RegistrationResult(invert(T_last) @ T, success=not degenerate,
                                         reason=f"tracking: {degenerate}" if degenerate else "")
             verdict = gate.judge(result, pred_rel, tol)
@@ -184,6 +195,8 @@ class TrackedOdometry(FrameTracker):
                 self.counters["tracked"] += 1
                 step = self._accept(stamp_ns, T, TRACK, result,
                                     f"tracked across {dt:.2f} s, checked by the registrar" if gap else "", cloud.xyz)
+                if refined is not None:  # the sweep's own twist predicts the next frame and deskews it
+                    self.motion.observe_sweep(refined.twist, stamp_ns, refined.sweep_s)
                 self.map.update(frame, T, predicted)
                 self._keyframe(stamp_ns, cloud.xyz, T, force=gap)
                 return step

@@ -115,7 +115,7 @@ READ_ONLY_NOTE = " [read-only: read once at start-up; restart the node to change
 REBUILD_KEYS = ("hd2reg.checkpoint", "hd2reg.device")
 # Keys the tracker is built from (the local map's shape): a change builds a new one and restarts the odometry.
 TRACKER_KEYS = ("odometry.strategy", "odometry.track_voxel_m", "odometry.track_max_points_per_voxel",
-                "odometry.track_refine",
+                "odometry.track_refine", "odometry.deskew_refine",
                 "preprocess.max_range", "registration.threads")
 # Keys of a backend's per-frame preparation: the odometry's anchor frame was prepared with the old value, so a
 # change restarts the odometry (the next frame becomes the new origin) rather than mix two preparations.
