@@ -133,7 +133,7 @@ class FrameTracker(ABC):
         try:
             twist = self.motion.deskew_twist
             used = self.deskewer.apply(self.config.preprocess.deskew, xyz, point_times_ns, twist)
-            if used is not xyz:  # deskewed: kept for odometry.deskew_refine (the tracked strategy)
+            if used is not xyz and self.config.odometry.deskew_refine == "split":  # kept to be deskewed again
                 self._sweep = Sweep(np.asarray(xyz, dtype=np.float64), np.asarray(point_times_ns), twist.copy())
             # Times but no velocity yet: kept, so that the first motion's velocity can deskew it (``_late``).
             self._waiting = (xyz, point_times_ns) if self.deskewer.waiting else None
