@@ -4,8 +4,9 @@ deskew_refine: split``).
 The constant-velocity deskew (:mod:`.deskew`) moves a sweep with the motion model's twist: the motion between
 earlier frames, smoothed. A driver stamps a sweep at its start, so the sweep spans the *next* interval, which no
 earlier motion measures; a hand turning the sensor changes its rate by tens of deg/s from one sweep to the next,
-and the sweep is then deskewed degrees wrong at its end (hand-held walks with distortion: drift 3.5-5.9 % where
-the same walks without it have 0.2 %, docs/HANDHELD.md).
+and the sweep is then deskewed degrees wrong at its end (six held-out hand-held walks with distortion: drift
+12.8 % mean with that deskew alone, 1.25 % with this one, docs/HANDHELD_DISTORTED.md; without distortion 0.22 %,
+docs/HANDHELD.md).
 
 The sweep itself measures it. Deskewed with a twist xi' where the sensor moved with xi, the points fired around
 time tau register onto the map at ``T exp(tau (xi - xi'))`` (first order), T the pose at the stamp. So the
@@ -115,4 +116,3 @@ def _same_view(xyz: np.ndarray, early: np.ndarray, late: np.ndarray) -> bool:
     unit = xyz / np.maximum(np.linalg.norm(xyz, axis=1, keepdims=True), 1e-9)
     a, b = unit[early].mean(axis=0), unit[late].mean(axis=0)
     return float(a @ b) > SAME_VIEW_COS * float(np.linalg.norm(a) * np.linalg.norm(b))
-
