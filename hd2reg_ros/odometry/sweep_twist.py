@@ -82,8 +82,8 @@ def refine_sweep(local_map: LocalMap, sweep: Sweep, T: np.ndarray, config: Confi
     c = config.odometry
     same_view = _same_view(sweep.xyz, early, late)
     twist, pose = np.asarray(sweep.twist, dtype=np.float64), T
+    moved = deskew(sweep.xyz, sweep.times_ns, twist)
     for _ in range(ITERATIONS):
-        moved = deskew(sweep.xyz, sweep.times_ns, twist)
         poses = []
         for half in (early, late):
             xyz = clean_cloud(moved[half], config.preprocess, rng).xyz
@@ -101,7 +101,8 @@ def refine_sweep(local_map: LocalMap, sweep: Sweep, T: np.ndarray, config: Confi
                 or np.linalg.norm(candidate[:3]) > c.max_speed_mps:
             return None
         twist = candidate
-        cloud = clean_cloud(deskew(sweep.xyz, sweep.times_ns, twist), config.preprocess, rng).xyz
+        moved = deskew(sweep.xyz, sweep.times_ns, twist)  # the next round's halves come from it too
+        cloud = clean_cloud(moved, config.preprocess, rng).xyz
         frame, source = local_map.downsample(cloud)
         pose, degenerate = local_map.register(source, pose, frame=frame)
         if degenerate:
