@@ -43,6 +43,8 @@ register_node:
       weighted_svd: true
       refine: gicp
       gicp_neighbors: 20
+      network_points: 6000
+      max_voxel_scale: 1.7
     acceptance:
       enabled: true
       hd2reg_min_coarse_inliers: 0

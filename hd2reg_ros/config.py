@@ -214,6 +214,14 @@ class HD2RegConfig(_Section):
     gicp_neighbors: int = Field(20, ge=5, description="neighbours of each GICP covariance (small_gicp's default "
                                                       "10 leaves 16-beam rings' covariances near-degenerate: "
                                                       "scripts/bench_sensors.py, docs/SENSORS.md)")
+    network_points: int = Field(6000, ge=0, description="layer-0 point budget of the network: a cloud with more "
+                                                        "points at the model's voxel goes through the network at "
+                                                        "the finest coarser voxel (the model's x 4/3, 5/3, ... up "
+                                                        "to max_voxel_scale) that meets it, the coarsest when none "
+                                                        "does; GICP and the acceptance stay on the model's voxel. "
+                                                        "0: always the model's voxel")
+    max_voxel_scale: float = Field(1.7, ge=1.0, description="coarsest network voxel, as a multiple of the model's "
+                                                            "(the scales tried step by 1/3)")
 
 
 class RegistrationConfig(_Section):

@@ -132,8 +132,10 @@ def _stats(values: list[float]) -> dict:
     return {"mean": float(v.mean()), "median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
 
 
-def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_frames: int) -> dict:
-    """Stage breakdown of no-init pairs (HD2Reg beside FPFH), every_frame odometry, the shell command."""
+def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_frames: int,
+           overrides: dict | None = None) -> dict:
+    """Stage breakdown of no-init pairs (HD2Reg beside FPFH), every_frame odometry, the shell command (which runs
+    the defaults: ``overrides`` apply to the pairs and the odometry)."""
     import resource
     import subprocess
 
@@ -146,7 +148,8 @@ def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_fram
     from hd2reg_ros.registration.fpfh import FpfhRegistrar
     from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
 
-    config = Config().with_overrides({"hd2reg.checkpoint": checkpoint} if checkpoint else {})
+    config = Config().with_overrides({**({"hd2reg.checkpoint": checkpoint} if checkpoint else {}),
+                                      **(overrides or {})})
     methods = {"HD2Reg + GICP": HD2RegRegistrar(config), "FPFH + RANSAC + ICP": FpfhRegistrar(config)}
     cases = []
     for seq_dir in sequences:
@@ -337,7 +340,8 @@ def main() -> None:
     if args.from_json:
         out["stages"] = json.loads(Path(args.from_json).read_text())
     elif args.stages:
-        out["stages"] = stages(sequences, args.checkpoint, args.max_pairs, args.odometry_frames)
+        out["stages"] = stages(sequences, args.checkpoint, args.max_pairs, args.odometry_frames,
+                               dict(kv.split("=", 1) for kv in args.set))
         out["stages"]["command"] = "python scripts/bench_registration.py " + " ".join(sys.argv[1:])
         if args.stages_json and not args.from_json:
             Path(args.stages_json).parent.mkdir(parents=True, exist_ok=True)

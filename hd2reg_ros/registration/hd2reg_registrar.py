@@ -34,15 +34,23 @@ from .result import RegistrationResult
 from .surface import Surface, gicp_align
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "hd2reg_lidar.pt"
+BUDGET_TOLERANCE = 1.25
+"""How far a cloud may pass ``hd2reg.network_points`` before the network voxel of a stream changes."""
 
 
 @dataclass
 class HD2RegFrame:
     """A cloud prepared for registration: voxelised points (the network's layer 0) and, when the model's encoder
-    is per cloud, its single-cloud pyramid and encoder features, so a frame is encoded once in odometry."""
+    is per cloud, its single-cloud pyramid and encoder features, so a frame is encoded once in odometry.
+
+    ``geometry`` is the cloud at the model's voxel (GICP, normals, the acceptance evidence); ``points`` the same
+    cloud at ``voxel_scale`` times that voxel, where a dense cloud meets ``hd2reg.network_points`` (else the same
+    array as ``geometry``)."""
 
     points: np.ndarray  # (N, 3) float64, sensor frame
     prepare_ms: float
+    geometry: np.ndarray | None = None  # (M, 3) float64 at the model's voxel; None: ``points``
+    voxel_scale: float = 1.0
     pyramid: Any = None  # Pyramid of this cloud alone
     encoding: Any = None  # Encoding of this cloud alone
     timings_ms: dict = field(default_factory=dict)  # pyramid / encoder time spent in prepare
@@ -77,6 +85,7 @@ class HD2RegRegistrar:
             self.device = next(model.parameters()).device
             model_config = model_config or model.config
         self.model, self.model_config = model, model_config
+        self._scale_hint = 0  # index into voxel_scales() of the last prepared cloud (a hint: any thread may set it)
 
     # -- preparation and network ----------------------------------------------------------------------------------
     @property
@@ -102,26 +111,90 @@ class HD2RegRegistrar:
         """Voxelised points a cloud needs before registration is attempted."""
         return max(self.config.hd2reg.min_coarse_inliers * 4, 50)
 
+    def voxel_scales(self) -> list[float]:
+        """Network voxels tried for a dense cloud, as multiples of the model's: 1, 4/3, 5/3, ... up to
+        ``hd2reg.max_voxel_scale``."""
+        steps = int(round((self.config.hd2reg.max_voxel_scale - 1.0) * 3.0, 6))
+        return [1.0 + k / 3.0 for k in range(steps + 1)]
+
     def prepare(self, xyz: np.ndarray) -> HD2RegFrame:
-        """Voxelise; with a per-cloud encoder also build the cloud's pyramid and run the encoder once."""
+        """Voxelise (at the model's voxel, and coarser for the network where the cloud is over the point budget);
+        with a per-cloud encoder also build the cloud's pyramid and run the encoder once."""
+        t0 = time.perf_counter()
+        geometry = grid_subsample(np.asarray(xyz, dtype=np.float64), self.model_config.first_voxel)
+        scale, points = self._network_voxel(geometry)
+        frame = HD2RegFrame(points, (time.perf_counter() - t0) * 1e3, geometry=geometry, voxel_scale=scale)
+        self._encode(frame)
+        return frame
+
+    def _network_voxel(self, geometry: np.ndarray) -> tuple[float, np.ndarray]:
+        """(voxel scale, layer-0 points) of a cloud under ``hd2reg.network_points``, with hysteresis around the
+        last frame's scale: a stream whose clouds sit near the budget stays at one scale (else consecutive frames
+        would differ and every pair re-encode one), moving coarser only beyond BUDGET_TOLERANCE x the budget and
+        finer only within 1 / BUDGET_TOLERANCE of it."""
+        budget, scales = self.config.hd2reg.network_points, self.voxel_scales()
+        if not budget or len(scales) == 1:
+            return 1.0, geometry
+        voxel = self.model_config.first_voxel
+
+        def at(k: int) -> np.ndarray:
+            return geometry if k == 0 else grid_subsample(geometry, scales[k] * voxel)
+
+        k = min(self._scale_hint, len(scales) - 1)
+        points = at(k)
+        if len(points) > BUDGET_TOLERANCE * budget:
+            while len(points) > budget and k + 1 < len(scales):
+                k += 1
+                points = at(k)
+        else:
+            while k > 0:
+                finer = at(k - 1)
+                if len(finer) > budget / BUDGET_TOLERANCE:
+                    break
+                k, points = k - 1, finer
+        self._scale_hint = k
+        return scales[k], points
+
+    def _network_points(self, frame: HD2RegFrame) -> np.ndarray:
+        """The frame's layer-0 points in the model's units: a voxel ``s`` times the model's seen as the model's
+        own voxel (KPConv's kernels are in metres and the attention's kNN graph does not depend on scale, so
+        the network on the cloud scaled by 1/s is the network with every radius scaled by s)."""
+        return frame.points if frame.voxel_scale == 1.0 else frame.points / frame.voxel_scale
+
+    def _encode(self, frame: HD2RegFrame) -> None:
+        """With a per-cloud encoder: the frame's pyramid and encoder features (timed into ``frame.timings_ms``)."""
         import torch
 
         from ..model.pyramid import build_cloud_pyramid
 
-        t0 = time.perf_counter()
-        points = grid_subsample(np.asarray(xyz, dtype=np.float64), self.model_config.first_voxel)
-        frame = HD2RegFrame(points, (time.perf_counter() - t0) * 1e3)
-        if self.model is not None and self.model.encoder_is_per_cloud and len(points) >= self.min_points:
-            mc = self.model_config
-            self._apply_torch_threads()
-            t1 = time.perf_counter()
-            frame.pyramid = build_cloud_pyramid(points, mc.num_layers, mc.first_voxel, mc.conv_radius,
-                                                mc.neighbor_limits, self.workers).to(self.device)
-            t2 = time.perf_counter()
-            with torch.no_grad():
-                frame.encoding = self.model.encode(frame.pyramid)
-            frame.timings_ms = {"pyramid": (t2 - t1) * 1e3, "encoder": (time.perf_counter() - t2) * 1e3}
-        return frame
+        if self.model is None or not self.model.encoder_is_per_cloud or len(frame.points) < self.min_points:
+            frame.pyramid = frame.encoding = None
+            return
+        mc = self.model_config
+        self._apply_torch_threads()
+        t1 = time.perf_counter()
+        frame.pyramid = build_cloud_pyramid(self._network_points(frame), mc.num_layers, mc.first_voxel,
+                                            mc.conv_radius, mc.neighbor_limits, self.workers).to(self.device)
+        t2 = time.perf_counter()
+        with torch.no_grad():
+            frame.encoding = self.model.encode(frame.pyramid)
+        for key, ms in (("pyramid", (t2 - t1) * 1e3), ("encoder", (time.perf_counter() - t2) * 1e3)):
+            frame.timings_ms[key] = frame.timings_ms.get(key, 0.0) + ms
+
+    def _same_voxel(self, source: HD2RegFrame, target: HD2RegFrame) -> None:
+        """Both frames at one network voxel, the finer of the two (descriptors compare only at one scale): the
+        coarser frame is voxelised again from its geometry and re-encoded (in odometry, rarely: one sensor's
+        frames fall on the same side of the budget)."""
+        scale = min(source.voxel_scale, target.voxel_scale)
+        for frame in (source, target):
+            if frame.voxel_scale != scale:
+                t0 = time.perf_counter()
+                geometry = frame.points if frame.geometry is None else frame.geometry
+                frame.geometry, frame.voxel_scale = geometry, scale
+                frame.points = geometry if scale == 1.0 else grid_subsample(geometry,
+                                                                            scale * self.model_config.first_voxel)
+                frame.prepare_ms += (time.perf_counter() - t0) * 1e3
+                self._encode(frame)
 
     def features(self, source: HD2RegFrame, target: HD2RegFrame) -> tuple[dict, dict, dict]:
         """Network outputs split per cloud (numpy) and timings: ({key: (N, ...)}, {key: (M, ...)}, timings).
@@ -137,6 +210,7 @@ class HD2RegRegistrar:
         if self.model is None:
             raise ValueError("this registrar was built for matching only (no network)")
         mc = self.model_config
+        self._same_voxel(source, target)
         self._apply_torch_threads()
         t0 = time.perf_counter()
         with torch.no_grad():
@@ -145,8 +219,9 @@ class HD2RegRegistrar:
                 out = self.model.decode(pyramid, stack_encodings(source.encoding, target.encoding))
                 timings = {"network": (time.perf_counter() - t0) * 1e3}
             else:
-                pyramid = build_pyramid(source.points, target.points, mc.num_layers, mc.first_voxel,
-                                        mc.conv_radius, mc.neighbor_limits, self.workers)
+                pyramid = build_pyramid(self._network_points(source), self._network_points(target),
+                                        mc.num_layers, mc.first_voxel, mc.conv_radius, mc.neighbor_limits,
+                                        self.workers)
                 t1 = time.perf_counter()
                 out = self.model(pyramid.to(self.device))
                 timings = {"pyramid": (t1 - t0) * 1e3, "network": (time.perf_counter() - t1) * 1e3}
@@ -163,6 +238,7 @@ class HD2RegRegistrar:
                           initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """source, target: prepared frames. ``initial_guess`` (T_target_source, e.g. the motion prior) only
         cross-checks a result that departs from it (module docstring); it never steers the matching."""
+        self._same_voxel(source, target)
         # Each frame's own preparation (voxelise, pyramid, encoder) is reported in full, also when odometry did
         # it one call earlier for the previous pair.
         timings = {"prepare": source.prepare_ms + target.prepare_ms}
@@ -180,7 +256,7 @@ class HD2RegRegistrar:
         t0 = time.perf_counter()
         for frame in (source, target):
             if frame.surface is None:
-                frame.surface = self.surface(frame.points)
+                frame.surface = self.surface(frame.points if frame.geometry is None else frame.geometry)
             _ = frame.surface.normals  # built here so that the "normals" timing holds them
         timings["normals"] = (time.perf_counter() - t0) * 1e3
         result = self.register_features(source.points, target.points, fs, ft, initial_guess=initial_guess,
@@ -202,8 +278,9 @@ class HD2RegRegistrar:
         src (N, 3), tgt (M, 3) float64; fs/ft: dicts with f_low (·, C), f_high (·, C) unit descriptors and
         s_low, s_high, overlap (·,) in [0, 1]; initial_guess (4, 4) T_target_source for the cross-check of the
         module docstring; source_surface / target_surface: the clouds' :class:`Surface` (normals for the
-        degeneracy check and the acceptance evidence, trees, GICP covariances), built here when None (a prepared
-        frame keeps its own). The result carries its acceptance evidence
+        degeneracy check and the acceptance evidence, trees, GICP covariances), built on src / tgt here when None
+        (a prepared frame keeps its own, on its cloud at the model's voxel, which may be finer than src / tgt:
+        the geometry after the match is judged on it, as the acceptance was calibrated). The result carries its acceptance evidence
         (``registration/acceptance.py``) and fails with an ``"acceptance: ..."`` reason when a test fails.
         """
         c = self.config.hd2reg
@@ -295,7 +372,8 @@ class HD2RegRegistrar:
             counts["from_initial_guess"] = 0
             if initial_guess is not None and self._departs(T, initial_guess):
                 T_prior = gicp_align(source_surface, target_surface, initial_guess, gate)
-                if self._support(tree, src, T_prior) > self._support(tree, src, T):
+                geometry = source_surface.points
+                if self._support(tree, geometry, T_prior) > self._support(tree, geometry, T):
                     T = T_prior
                     counts["from_initial_guess"] = 1
             timings["refine"] = (time.perf_counter() - t0) * 1e3
@@ -305,7 +383,7 @@ class HD2RegRegistrar:
         # free directions, whatever the descriptors say, while fine pairs clustered on a few surfaces of a
         # well-constrained scene do not (test_matches_on_one_plane_of_a_constrained_scene_are_not_degenerate).
         t0 = time.perf_counter()
-        warped = transform_points(T, src)
+        warped = transform_points(T, source_surface.points)
         target_normals = target_surface.normals
         geo = alignment_evidence(tree, warped, self.overlap_gate, target_normals, source_surface.normals, T[:3, :3],
                                  self.workers)
@@ -320,7 +398,7 @@ class HD2RegRegistrar:
         evidence.free_space_violation = geo.free_space_violation
         evidence.normal_agreement = geo.normal_agreement
         if len(fine_pairs):
-            gap = np.linalg.norm(warped[fine_pairs[:, 0]] - tgt[fine_pairs[:, 1]], axis=1)
+            gap = np.linalg.norm(transform_points(T, src[fine_pairs[:, 0]]) - tgt[fine_pairs[:, 1]], axis=1)
             evidence.fine_inliers = int(np.sum(gap < self.overlap_gate))
             evidence.fine_inlier_ratio = evidence.fine_inliers / len(fine_pairs)
         else:
