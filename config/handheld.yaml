@@ -6,7 +6,9 @@
 # point-to-point ICP (a few cm per frame on Livox-style scans): VGICP refines it (odometry.track_refine). A hand's
 # turn also changes its rate by tens of deg/s from one sweep to the next, faster than the motion model's velocity
 # follows: sweeps with per-point times are deskewed again with their own twist, measured from their two halves on
-# the local map (odometry.deskew_refine; docs/HANDHELD_DISTORTED.md).
+# the local map (odometry.deskew_refine; docs/HANDHELD_DISTORTED.md). A forward-looking Livox close to a wall
+# returns more points than the network's budget (hd2reg.network_points), and such a sparse-field cloud loses
+# matches at the coarser voxel (docs/SENSORS.md): the network keeps the model's voxel here.
 # Measured: scripts/bench_handheld.py, docs/HANDHELD.md and docs/HANDHELD_DISTORTED.md. Only these keys change; the rest are the defaults.
 #   hd2reg odometry BAG --out OUT --config config/handheld.yaml [--checkpoint livox]
 #   ros2 run hd2reg_ros register_node --ros-args --params-file config/handheld.yaml
@@ -19,3 +21,5 @@ register_node:
       max_speed_mps: 5.0
       track_refine: vgicp
       deskew_refine: split
+    hd2reg:
+      network_points: 0

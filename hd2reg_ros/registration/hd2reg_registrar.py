@@ -12,6 +12,13 @@ When the most supported coarse hypothesis fails the checks (degeneracy, acceptan
 1`` next distinct RANSAC hypotheses go through the same local stage, refinement and checks, and the accepted one
 with the largest structure overlap is returned (``counts['hypothesis']``: its rank); the timings of a result are
 its own hypothesis's.
+
+A cloud denser than ``hd2reg.network_points`` at the model's voxel goes through the network at a coarser voxel
+(the model's x 4/3 or 5/3): its coordinates divided by that scale, which for KPConv's metric kernels and the
+attention's scale-free kNN graph is the trained network with every radius scaled up (test_network_voxel.py).
+The network's cost falls with its points; GICP, the degeneracy check and the acceptance evidence stay on the
+cloud at the model's voxel, where the acceptance was calibrated. Measured with ``scripts/bench_registration.py
+--stages`` and ``scripts/bench_sensors.py`` (docs/PERFORMANCE.md, docs/SENSORS.md).
 """
 
 from __future__ import annotations
@@ -34,8 +41,6 @@ from .result import RegistrationResult
 from .surface import Surface, gicp_align
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "hd2reg_lidar.pt"
-BUDGET_TOLERANCE = 1.25
-"""How far a cloud may pass ``hd2reg.network_points`` before the network voxel of a stream changes."""
 
 
 @dataclass
@@ -85,7 +90,6 @@ class HD2RegRegistrar:
             self.device = next(model.parameters()).device
             model_config = model_config or model.config
         self.model, self.model_config = model, model_config
-        self._scale_hint = 0  # index into voxel_scales() of the last prepared cloud (a hint: any thread may set it)
 
     # -- preparation and network ----------------------------------------------------------------------------------
     @property
@@ -128,32 +132,19 @@ class HD2RegRegistrar:
         return frame
 
     def _network_voxel(self, geometry: np.ndarray) -> tuple[float, np.ndarray]:
-        """(voxel scale, layer-0 points) of a cloud under ``hd2reg.network_points``, with hysteresis around the
-        last frame's scale: a stream whose clouds sit near the budget stays at one scale (else consecutive frames
-        would differ and every pair re-encode one), moving coarser only beyond BUDGET_TOLERANCE x the budget and
-        finer only within 1 / BUDGET_TOLERANCE of it."""
-        budget, scales = self.config.hd2reg.network_points, self.voxel_scales()
-        if not budget or len(scales) == 1:
+        """(voxel scale, layer-0 points) of a cloud under ``hd2reg.network_points``: the finest scale whose
+        voxelisation meets the budget, the coarsest when none does. A function of the cloud alone, so a pair's
+        result does not depend on what was registered before; a stream whose clouds straddle a step costs a
+        re-encoding where two frames differ (``_same_voxel``)."""
+        budget = self.config.hd2reg.network_points
+        if not budget or len(geometry) <= budget:
             return 1.0, geometry
-        voxel = self.model_config.first_voxel
-
-        def at(k: int) -> np.ndarray:
-            return geometry if k == 0 else grid_subsample(geometry, scales[k] * voxel)
-
-        k = min(self._scale_hint, len(scales) - 1)
-        points = at(k)
-        if len(points) > BUDGET_TOLERANCE * budget:
-            while len(points) > budget and k + 1 < len(scales):
-                k += 1
-                points = at(k)
-        else:
-            while k > 0:
-                finer = at(k - 1)
-                if len(finer) > budget / BUDGET_TOLERANCE:
-                    break
-                k, points = k - 1, finer
-        self._scale_hint = k
-        return scales[k], points
+        scales, points = self.voxel_scales(), geometry
+        for scale in scales[1:]:
+            points = grid_subsample(geometry, scale * self.model_config.first_voxel)
+            if len(points) <= budget:
+                return scale, points
+        return scales[-1], points
 
     def _network_points(self, frame: HD2RegFrame) -> np.ndarray:
         """The frame's layer-0 points in the model's units: a voxel ``s`` times the model's seen as the model's

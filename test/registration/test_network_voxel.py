@@ -10,7 +10,7 @@ from hd2reg_ros.geometry.se3 import random_transform, rre_deg, rte_m, transform_
 from hd2reg_ros.geometry.subsample import grid_subsample
 from hd2reg_ros.model.hd2reg import HD2RegNet
 from hd2reg_ros.model.pyramid import build_pyramid
-from hd2reg_ros.registration.hd2reg_registrar import BUDGET_TOLERANCE, HD2RegRegistrar
+from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
 from scene_helpers import structured_scene
 from test_hd2reg_matching import oracle_outputs
 
@@ -76,18 +76,15 @@ def test_a_dense_cloud_goes_through_the_network_coarser_and_keeps_its_geometry(s
         assert same.voxel_scale == 1.0 and same.points is same.geometry
 
 
-def test_a_stream_near_the_budget_keeps_one_scale(scene):
-    """Hysteresis: a stream at the coarser scale stays there for a cloud that meets the budget at the model's
-    voxel but not by the tolerance, which a new stream sends through at the model's voxel."""
+def test_the_scale_is_a_function_of_the_cloud_alone(scene):
+    """No state between calls: a cloud under the budget goes through at the model's voxel whatever came before,
+    so a pair's result does not depend on the history of the registrar."""
     sparse = scene[np.random.default_rng(0).random(len(scene)) < 0.5]
-    n = len(grid_subsample(sparse, VOXEL))
-    budget = int(n / 0.9)  # budget / BUDGET_TOLERANCE < n <= budget
-    assert budget / BUDGET_TOLERANCE < n <= budget < BUDGET_TOLERANCE * budget < len(grid_subsample(scene, VOXEL))
-    settings = {"network_points": budget, "max_voxel_scale": 1.34}  # scales 1 and 4/3
-    assert registrar(**settings).prepare(sparse).voxel_scale == 1.0
-    stream = registrar(**settings)
-    assert stream.prepare(scene).voxel_scale == pytest.approx(4 / 3)
-    assert stream.prepare(sparse).voxel_scale == pytest.approx(4 / 3)
+    budget = len(grid_subsample(sparse, VOXEL))
+    reg = registrar(network_points=budget)
+    assert reg.prepare(scene).voxel_scale > 1.0
+    assert reg.prepare(sparse).voxel_scale == 1.0
+    assert reg.prepare(scene).voxel_scale == registrar(network_points=budget).prepare(scene).voxel_scale
 
 
 def test_a_pair_at_two_scales_is_matched_at_the_finer_one(scene):
