@@ -55,7 +55,9 @@ class HD2RegFrame:
     points: np.ndarray  # (N, 3) float64, sensor frame
     prepare_ms: float
     geometry: np.ndarray | None = None  # (M, 3) float64 at the model's voxel; None: ``points``
-    voxel_scale: float = 1.0
+    voxel_scale: float = 1.0  # of points / pyramid / encoding
+    budget_scale: float = 1.0  # the scale the budget chose for this cloud
+    levels: dict = field(default_factory=dict, repr=False)  # other scales built: {scale: (points, pyramid, encoding)}
     pyramid: Any = None  # Pyramid of this cloud alone
     encoding: Any = None  # Encoding of this cloud alone
     timings_ms: dict = field(default_factory=dict)  # pyramid / encoder time spent in prepare
@@ -127,7 +129,8 @@ class HD2RegRegistrar:
         t0 = time.perf_counter()
         geometry = grid_subsample(np.asarray(xyz, dtype=np.float64), self.model_config.first_voxel)
         scale, points = self._network_voxel(geometry)
-        frame = HD2RegFrame(points, (time.perf_counter() - t0) * 1e3, geometry=geometry, voxel_scale=scale)
+        frame = HD2RegFrame(points, (time.perf_counter() - t0) * 1e3, geometry=geometry, voxel_scale=scale,
+                            budget_scale=scale)
         self._encode(frame)
         return frame
 
@@ -172,26 +175,39 @@ class HD2RegRegistrar:
         for key, ms in (("pyramid", (t2 - t1) * 1e3), ("encoder", (time.perf_counter() - t2) * 1e3)):
             frame.timings_ms[key] = frame.timings_ms.get(key, 0.0) + ms
 
-    def _same_voxel(self, source: HD2RegFrame, target: HD2RegFrame) -> None:
-        """Both frames at one network voxel, the finer of the two (descriptors compare only at one scale): the
-        coarser frame is voxelised again from its geometry and re-encoded (in odometry, rarely: one sensor's
-        frames fall on the same side of the budget)."""
-        scale = min(source.voxel_scale, target.voxel_scale)
-        for frame in (source, target):
-            if frame.voxel_scale != scale:
-                t0 = time.perf_counter()
-                geometry = frame.points if frame.geometry is None else frame.geometry
-                frame.geometry, frame.voxel_scale = geometry, scale
-                frame.points = geometry if scale == 1.0 else grid_subsample(geometry,
-                                                                            scale * self.model_config.first_voxel)
-                frame.prepare_ms += (time.perf_counter() - t0) * 1e3
-                self._encode(frame)
+    def _use_scale(self, frame: HD2RegFrame, scale: float) -> None:
+        """Switch the frame's network input to ``scale`` (voxelised from its geometry and encoded on first use; the
+        scale it leaves is kept for the next pair)."""
+        if frame.voxel_scale == scale:
+            return
+        frame.levels[frame.voxel_scale] = (frame.points, frame.pyramid, frame.encoding)
+        if scale in frame.levels:
+            frame.points, frame.pyramid, frame.encoding = frame.levels.pop(scale)
+            frame.voxel_scale = scale
+            return
+        t0 = time.perf_counter()
+        geometry = frame.points if frame.geometry is None else frame.geometry
+        frame.geometry, frame.voxel_scale = geometry, scale
+        frame.points = geometry if scale == 1.0 else grid_subsample(geometry, scale * self.model_config.first_voxel)
+        frame.prepare_ms += (time.perf_counter() - t0) * 1e3
+        self._encode(frame)
 
-    def features(self, source: HD2RegFrame, target: HD2RegFrame) -> tuple[dict, dict, dict]:
+    def _same_voxel(self, source: HD2RegFrame, target: HD2RegFrame) -> float:
+        """Both frames at one network voxel, the finer of their budgets' (descriptors compare only at one scale);
+        returns it. A frame switched finer keeps its own scale too, so in odometry the next pair is not held at
+        the finer one."""
+        scale = min(source.budget_scale, target.budget_scale)
+        for frame in (source, target):
+            self._use_scale(frame, scale)
+        return scale
+
+    def features(self, source: HD2RegFrame, target: HD2RegFrame,
+                 same_voxel: bool = True) -> tuple[dict, dict, dict]:
         """Network outputs split per cloud (numpy) and timings: ({key: (N, ...)}, {key: (M, ...)}, timings).
 
         Frames with their own encoding are stacked and only the pair part (attention, decoders) runs; otherwise
-        the pair pyramid is built and the whole network runs on it.
+        the pair pyramid is built and the whole network runs on it. ``same_voxel``: first bring both frames to
+        the pair's network voxel (False: the caller did).
         """
         import torch
 
@@ -201,7 +217,8 @@ class HD2RegRegistrar:
         if self.model is None:
             raise ValueError("this registrar was built for matching only (no network)")
         mc = self.model_config
-        self._same_voxel(source, target)
+        if same_voxel:
+            self._same_voxel(source, target)
         self._apply_torch_threads()
         t0 = time.perf_counter()
         with torch.no_grad():
@@ -228,8 +245,29 @@ class HD2RegRegistrar:
     def register_prepared(self, source: HD2RegFrame, target: HD2RegFrame,
                           initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """source, target: prepared frames. ``initial_guess`` (T_target_source, e.g. the motion prior) only
-        cross-checks a result that departs from it (module docstring); it never steers the matching."""
-        self._same_voxel(source, target)
+        cross-checks a result that departs from it (module docstring); it never steers the matching.
+
+        A pair matched at a coarser network voxel (``hd2reg.network_points``) that fails is matched again at
+        the model's voxel: the budget buys time on the pairs that register, never a refusal the model's voxel
+        would not give (``counts['voxel_scale']``: the scale of the result; ``timings_ms['coarse_attempt']``:
+        the failed attempt's time)."""
+        t0 = time.perf_counter()
+        scale = self._same_voxel(source, target)
+        result = self._register_at_scale(source, target, initial_guess)
+        if result.success or scale == 1.0:
+            result.counts["voxel_scale"] = scale
+            return result
+        coarse_ms = (time.perf_counter() - t0) * 1e3
+        self._use_scale(source, 1.0)
+        self._use_scale(target, 1.0)
+        retry = self._register_at_scale(source, target, initial_guess)
+        retry.counts.update(voxel_scale=1.0, coarse_voxel_scale=scale)
+        retry.timings_ms["coarse_attempt"] = coarse_ms
+        return retry
+
+    def _register_at_scale(self, source: HD2RegFrame, target: HD2RegFrame,
+                           initial_guess: np.ndarray | None) -> RegistrationResult:
+        """One attempt with the frames at their current network voxel."""
         # Each frame's own preparation (voxelise, pyramid, encoder) is reported in full, also when odometry did
         # it one call earlier for the previous pair.
         timings = {"prepare": source.prepare_ms + target.prepare_ms}
@@ -241,7 +279,7 @@ class HD2RegRegistrar:
             if len(frame.points) < self.min_points:
                 return RegistrationResult.failure(f"too few {name} points after voxelisation "
                                                   f"({len(frame.points)} < {self.min_points})", timings_ms=timings)
-        fs, ft, t_net = self.features(source, target)
+        fs, ft, t_net = self.features(source, target, same_voxel=False)
         timings.update({k: timings.get(k, 0.0) + v for k, v in t_net.items()})
         # The surface is kept on the frame: in odometry this source is the next pair's target.
         t0 = time.perf_counter()

@@ -118,3 +118,41 @@ def test_the_geometry_after_the_match_is_judged_on_the_model_voxel(scene):
     assert result.success, result.reason
     assert rre_deg(result.T_target_source, T_gt) < 0.05 and rte_m(result.T_target_source, T_gt) < 0.02
     assert result.counts["overlap_points"] > len(src)  # counted on the source geometry, not the coarse points
+
+
+def test_a_failed_coarse_pair_is_matched_again_at_the_model_voxel(scene, monkeypatch):
+    """The budget never costs a registration: a refusal at the coarser voxel is retried at the model's; the
+    frames keep both encodings, so the next pair is coarse again without encoding anything twice."""
+    from hd2reg_ros.registration.result import RegistrationResult
+
+    model = small_model()
+    reg = registrar(model, network_points=100)  # over the budget at every scale: the coarsest, 5/3
+    a, b, c = reg.prepare(scene), reg.prepare(scene + 0.02), reg.prepare(scene - 0.02)
+    assert a.voxel_scale == b.voxel_scale == c.voxel_scale > 1.0
+    coarse_scale, n_coarse = a.voxel_scale, len(a.points)
+    seen = []
+
+    def only_fine_succeeds(src, tgt, fs, ft, **kwargs):
+        seen.append(len(src))
+        ok = len(src) > n_coarse
+        return RegistrationResult(np.eye(4), success=ok, reason="" if ok else "acceptance: test", counts={},
+                                  timings_ms={})
+
+    monkeypatch.setattr(reg, "register_features", only_fine_succeeds)
+    encoded = []
+    encode = reg._encode
+    monkeypatch.setattr(reg, "_encode", lambda frame: encoded.append(frame) or encode(frame))
+    result = reg.register_prepared(a, b)
+    assert result.success and seen == [n_coarse, len(a.geometry)]
+    assert result.counts["voxel_scale"] == 1.0 and result.counts["coarse_voxel_scale"] == coarse_scale
+    assert result.timings_ms["coarse_attempt"] > 0.0
+    assert encoded == [a, b]  # each encoded once more, at the model's voxel
+    # The next pair (b as the target of c, as in odometry) goes back to the coarse voxel: b's coarse encoding
+    # is reused, nothing is encoded.
+    encoded.clear()
+    seen.clear()
+    monkeypatch.setattr(reg, "register_features", lambda src, tgt, fs, ft, **kw: seen.append(len(src)) or
+                        RegistrationResult(np.eye(4), success=True, counts={}, timings_ms={}))
+    nxt = reg.register_prepared(c, b)
+    assert nxt.success and nxt.counts["voxel_scale"] == coarse_scale and seen == [len(c.points)]
+    assert b.voxel_scale == coarse_scale and encoded == []
