@@ -219,7 +219,8 @@ class HD2RegConfig(_Section):
                                                         "the finest coarser voxel (the model's x 4/3, 5/3, ... up "
                                                         "to max_voxel_scale) that meets it, the coarsest when none "
                                                         "does; GICP and the acceptance stay on the model's voxel. "
-                                                        "0: always the model's voxel")
+                                                        "With refine gicp only (the SVD's precision is the "
+                                                        "network's voxel). 0: always the model's voxel")
     max_voxel_scale: float = Field(1.7, ge=1.0, description="coarsest network voxel, as a multiple of the model's "
                                                             "(the scales tried step by 1/3)")
 

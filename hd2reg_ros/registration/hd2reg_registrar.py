@@ -138,9 +138,11 @@ class HD2RegRegistrar:
         """(voxel scale, layer-0 points) of a cloud under ``hd2reg.network_points``: the finest scale whose
         voxelisation meets the budget, the coarsest when none does. A function of the cloud alone, so a pair's
         result does not depend on what was registered before; a stream whose clouds straddle a step costs a
-        re-encoding where two frames differ (``_same_voxel``)."""
+        re-encoding where two frames differ (``_same_voxel``). Only with ``hd2reg.refine: gicp``: the paper's
+        pipeline ends on the SVD of the local F^L matches, whose precision is the network's voxel (on the 88
+        held-out benchmark pairs 0.32 -> 0.44 deg, 6.5 -> 13 cm at the coarser voxel; with GICP unchanged)."""
         budget = self.config.hd2reg.network_points
-        if not budget or len(geometry) <= budget:
+        if not budget or self.config.hd2reg.refine != "gicp" or len(geometry) <= budget:
             return 1.0, geometry
         scales, points = self.voxel_scales(), geometry
         for scale in scales[1:]:

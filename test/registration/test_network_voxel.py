@@ -70,8 +70,10 @@ def test_a_dense_cloud_goes_through_the_network_coarser_and_keeps_its_geometry(s
     k = scales.index(frame.voxel_scale)
     assert len(frame.points) <= budget or k == len(scales) - 1
     assert len(grid_subsample(geometry, scales[k - 1] * VOXEL)) > budget
-    # Under the budget, or with it off, the network sees the geometry itself.
-    for reg in (registrar(network_points=len(geometry)), registrar(network_points=0)):
+    # Under the budget, with it off, or for the paper's pipeline (SVD last, no GICP), the network sees the
+    # geometry itself.
+    for reg in (registrar(network_points=len(geometry)), registrar(network_points=0),
+                registrar(network_points=budget, refine="none")):
         same = reg.prepare(scene)
         assert same.voxel_scale == 1.0 and same.points is same.geometry
 
