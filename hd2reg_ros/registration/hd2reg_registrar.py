@@ -311,8 +311,9 @@ class HD2RegRegistrar:
         module docstring; source_surface / target_surface: the clouds' :class:`Surface` (normals for the
         degeneracy check and the acceptance evidence, trees, GICP covariances), built on src / tgt here when None
         (a prepared frame keeps its own, on its cloud at the model's voxel, which may be finer than src / tgt:
-        the geometry after the match is judged on it, as the acceptance was calibrated). The result carries its acceptance evidence
-        (``registration/acceptance.py``) and fails with an ``"acceptance: ..."`` reason when a test fails.
+        the geometry after the match is judged on it, as the acceptance was calibrated). The result carries its
+        acceptance evidence (``registration/acceptance.py``) and fails with an ``"acceptance: ..."`` reason when
+        a test fails.
         """
         c = self.config.hd2reg
         rng = np.random.default_rng(self.config.registration.seed)
