@@ -146,10 +146,14 @@ class HD2RegRegistrar:
             return 1.0, geometry
         scales, points = self.voxel_scales(), geometry
         for scale in scales[1:]:
-            points = grid_subsample(geometry, scale * self.model_config.first_voxel)
+            points = self._at_scale(geometry, scale)
             if len(points) <= budget:
                 return scale, points
         return scales[-1], points
+
+    def _at_scale(self, geometry: np.ndarray, scale: float) -> np.ndarray:
+        """The cloud at ``scale`` times the model's voxel (itself at 1)."""
+        return geometry if scale == 1.0 else grid_subsample(geometry, scale * self.model_config.first_voxel)
 
     def _network_points(self, frame: HD2RegFrame) -> np.ndarray:
         """The frame's layer-0 points in the model's units: a voxel ``s`` times the model's seen as the model's
@@ -190,7 +194,7 @@ class HD2RegRegistrar:
         t0 = time.perf_counter()
         geometry = frame.points if frame.geometry is None else frame.geometry
         frame.geometry, frame.voxel_scale = geometry, scale
-        frame.points = geometry if scale == 1.0 else grid_subsample(geometry, scale * self.model_config.first_voxel)
+        frame.points = self._at_scale(geometry, scale)
         frame.prepare_ms += (time.perf_counter() - t0) * 1e3
         self._encode(frame)
 
