@@ -1,8 +1,15 @@
-"""Grid (voxel) subsampling: one barycentre per occupied cell, as KPConv/Predator's ``grid_subsampling``."""
+"""Grid (voxel) subsampling: one barycentre per occupied cell, as KPConv/Predator's ``grid_subsampling``.
+
+Computed in torch: ``torch.unique`` + ``index_add_`` give the same cells, in the same order and to the bit, as
+the numpy version (``np.unique`` + ``bincount``) in about half its time on a 120k-point scan (17 -> 9 ms; the
+prepare and pyramid stages of ``scripts/bench_registration.py --stages``). Open3D's voxel filter is as fast but
+puts its grid origin half a voxel off KPConv's and returns the cells in hash order.
+"""
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 
 def grid_subsample(points: np.ndarray, voxel: float,
@@ -39,24 +46,23 @@ def grid_subsample(points: np.ndarray, voxel: float,
     if not np.all(np.isfinite(points)):
         raise ValueError("points contain NaN or inf")
 
-    origin = np.floor(points.min(axis=0) / voxel) * voxel
-    cells = np.floor((points - origin) / voxel).astype(np.int64)
+    p = torch.from_numpy(points)
+    origin = torch.floor(p.min(dim=0).values / voxel) * voxel
     # Round-off can put a point at the minimum into cell -1; it belongs to cell 0.
-    np.maximum(cells, 0, out=cells)
-    dims = cells.max(axis=0) + 1
-    if float(np.prod(dims.astype(np.float64))) < 2.0 ** 62:
-        # One int64 key per cell: a 1-D unique is much faster than unique(axis=0) and sorts the same way.
-        keys = np.ravel_multi_index(cells.T, tuple(dims))
-        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    cells = torch.floor((p - origin) / voxel).to(torch.int64).clamp_min_(0)
+    dims = (cells.max(dim=0).values + 1).tolist()
+    if float(np.prod(np.asarray(dims, dtype=np.float64))) < 2.0 ** 62:
+        # One int64 key per cell (x-major): a 1-D unique is much faster than unique(dim=0) and sorts the same way.
+        keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+        _, inverse, counts = torch.unique(keys, sorted=True, return_inverse=True, return_counts=True)
     else:
-        _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+        _, inverse, counts = torch.unique(cells, dim=0, sorted=True, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
-    n_cells = len(counts)
+    counts = counts.to(torch.float64)[:, None]
 
     def cell_mean(values: np.ndarray) -> np.ndarray:
-        sums = np.stack([np.bincount(inverse, weights=values[:, c], minlength=n_cells)
-                         for c in range(values.shape[1])], axis=1)
-        return sums / counts[:, None]
+        sums = torch.zeros((len(counts), values.shape[1]), dtype=torch.float64)
+        return (sums.index_add_(0, inverse, torch.from_numpy(values)) / counts).numpy()
 
     sub_points = cell_mean(points)
     if features is None:

@@ -77,7 +77,8 @@ class KPConv(nn.Module):
             (c, K, H) weights ``max(0, 1 - d / sigma)`` (a transposed view); no gradient (geometry and kernel
             points are fixed).
         """
-        rel = s_pts_padded[neighb_inds] - q_pts[:, None, :]  # (c, H, 3)
+        # index_select of the flat indices: ~3x faster than advanced indexing with the (c, H) matrix on CPU.
+        rel = s_pts_padded.index_select(0, neighb_inds.reshape(-1)).view(*neighb_inds.shape, 3) - q_pts[:, None, :]
         kp = self.kernel_points.to(rel.dtype)
         # One GEMM gives |rel - kp|^2 = |rel|^2 - 2 rel.kp + |kp|^2 through augmented vectors [rel, |rel|^2, 1] and
         # [-2 kp, 1, |kp|^2]: ~2x faster than per-coordinate differences on the memory-bound (c, H, K) tensor.

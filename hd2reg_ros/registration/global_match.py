@@ -100,8 +100,11 @@ def _required_iterations(inlier_ratio: float, sample: int, confidence: float) ->
 
 def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, distance: float,
                  ransac_n: int = 3, max_iterations: int = 50_000, confidence: float = 0.999, seed: int = 0,
-                 batch: int = 512, edge_ratio: float = 0.9, hypotheses: int = 1) -> GlobalMatch:
-    """Vectorised correspondence RANSAC: ``batch`` minimal samples per round, each checked for consistent edge
+                 batch: int = 512, edge_ratio: float = 0.9, hypotheses: int = 1,
+                 max_batch: int = 16384) -> GlobalMatch:
+    """Vectorised correspondence RANSAC: ``batch`` minimal samples in the first round and twice as many in each
+    next one, up to ``max_batch`` (an easy pair stops after a small round; one that runs to the iteration cap pays
+    numpy's per-round overhead 8 times instead of 98), each checked for consistent edge
     lengths (ratio >= ``edge_ratio``, as Open3D's checker), fitted by batched Kabsch and scored by its inlier count
     over all correspondences; adaptive stop at ``confidence``; the best hypothesis is refitted on its inliers (as
     the Open3D one is).
@@ -126,6 +129,7 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
     i, j = np.triu_indices(ransac_n, 1)  # the sample's point pairs for the edge-length check
     while done < min(needed, max_iterations):
         b = int(min(batch, max_iterations - done))
+        batch = min(2 * batch, max_batch)
         idx = rng.integers(0, k, size=(b, ransac_n))
         done += b
         ps, qs = P[idx], Q[idx]  # (b, n, 3)
