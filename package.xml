@@ -30,6 +30,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-pydantic</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-open3d-pip</exec_depend>

@@ -19,7 +19,7 @@ PROVIDERS = {
     "launch_ros": "launch_ros", "ament_index_python": "ament_index_python",
     "numpy": "python3-numpy", "scipy": "python3-scipy", "yaml": "python3-yaml", "pydantic": "python3-pydantic",
     "tqdm": "python3-tqdm", "matplotlib": "python3-matplotlib", "torch": "python3-torch",
-    "open3d": "python3-open3d-pip", "rosbags": "python3-rosbags-pip",
+    "open3d": "python3-open3d-pip", "rosbags": "python3-rosbags-pip", "threadpoolctl": "python3-threadpoolctl",
     "small_gicp": NO_KEY,  # no rosdep key exists
     "kiss_icp": NO_KEY,  # no rosdep key exists (the tracked odometry's map and ICP)
 }

@@ -121,7 +121,8 @@ class KPConv(nn.Module):
             # A neighbour counts when its feature row sums to > 0 (the shadow row is 0): identical to summing the
             # gathered (Nq, H, Cin) rows as the reference does, without materialising them.
             positive = x_pad.detach().sum(dim=1) > 0
-            counts = positive[neighb_inds].sum(dim=1).clamp_min_(1).to(x.dtype)
+            counts = positive.index_select(0, neighb_inds.reshape(-1)).view(n_q, n_h).sum(dim=1)
+            counts = counts.clamp_min_(1).to(x.dtype)
 
         chunk = max(1, self.chunk_elements // max(1, n_h * max(self.in_dim, self.num_kernel_points)))
         if key is not None and key not in cache:

@@ -36,14 +36,16 @@ def sample_by_score(score: np.ndarray, count: int, rng: np.random.Generator) -> 
 def nearest_descriptor(queries: np.ndarray, refs: np.ndarray, chunk: int = 4096) -> np.ndarray:
     """(Q,) index of each query's nearest reference descriptor (L2), by matrix products in row chunks.
 
-    argmin_j |q - r_j|^2 = argmin_j (|r_j|^2 - 2 q.r_j): one BLAS product per chunk, in float32 (a ranking of
-    unit descriptors). A kd-tree in descriptor dimensions (32+) visits most of its leaves; with the products the
-    whole ``matching`` stage of 2000 x 2000 keypoints is ~15 ms (``scripts/bench_registration.py --stages``)."""
+    argmin_j |q - r_j|^2 = argmax_j (q.r_j - |r_j|^2 / 2), and with the augmented rows [q, 1] and
+    [r_j, -|r_j|^2 / 2] that is one BLAS product and an argmax per chunk, in float32 (a ranking of unit
+    descriptors), with no (Q, R) temporaries besides the product: 2000 x 2000 keypoints in ~6 ms, where
+    forming |r|^2 - 2 q.r took ~15 ms. A kd-tree in descriptor dimensions (32+) visits most of its leaves."""
     queries, refs = np.asarray(queries, dtype=np.float32), np.asarray(refs, dtype=np.float32)
-    r2 = np.einsum("ij,ij->i", refs, refs)
+    q_aug = np.hstack([queries, np.ones((len(queries), 1), dtype=np.float32)])
+    r_aug = np.hstack([refs, -0.5 * np.einsum("ij,ij->i", refs, refs)[:, None]]).T.copy()
     out = np.empty(len(queries), dtype=np.int64)
     for a in range(0, len(queries), chunk):
-        out[a:a + chunk] = np.argmin(r2[None, :] - 2.0 * (queries[a:a + chunk] @ refs.T), axis=1)
+        out[a:a + chunk] = np.argmax(q_aug[a:a + chunk] @ r_aug, axis=1)
     return out
 
 

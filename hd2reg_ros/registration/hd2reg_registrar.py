@@ -39,6 +39,7 @@ from .global_match import descriptor_matches, global_ransac, sample_by_score
 from .local_match import fine_alignment, local_cell_matches
 from .result import RegistrationResult
 from .surface import Surface, gicp_align
+from .threadpools import single_threaded_blas
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "hd2reg_lidar.pt"
 
@@ -123,6 +124,7 @@ class HD2RegRegistrar:
         steps = int(round((self.config.hd2reg.max_voxel_scale - 1.0) * 3.0, 6))
         return [1.0 + k / 3.0 for k in range(steps + 1)]
 
+    @single_threaded_blas()
     def prepare(self, xyz: np.ndarray) -> HD2RegFrame:
         """Voxelise (at the model's voxel, and coarser for the network where the cloud is over the point budget);
         with a per-cloud encoder also build the cloud's pyramid and run the encoder once."""
@@ -248,6 +250,7 @@ class HD2RegRegistrar:
         """source_xyz, target_xyz: (N, 3) sensor frames. Returns T_target_source."""
         return self.register_prepared(self.prepare(source_xyz), self.prepare(target_xyz), initial_guess)
 
+    @single_threaded_blas()
     def register_prepared(self, source: HD2RegFrame, target: HD2RegFrame,
                           initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """source, target: prepared frames. ``initial_guess`` (T_target_source, e.g. the motion prior) only
@@ -305,6 +308,7 @@ class HD2RegRegistrar:
         return Surface(points, normal_radius=3.0 * self.model_config.first_voxel,
                        threads=self.config.registration.threads, gicp_neighbors=self.config.hd2reg.gicp_neighbors)
 
+    @single_threaded_blas()
     def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict,
                           initial_guess: np.ndarray | None = None, source_surface: Surface | None = None,
                           target_surface: Surface | None = None) -> RegistrationResult:

@@ -5,7 +5,8 @@ import pytest
 
 from hd2reg_ros.geometry.alignment import batched_kabsch, kabsch
 from hd2reg_ros.geometry.se3 import random_transform, rre_deg, rte_m, transform_points
-from hd2reg_ros.registration.global_match import global_ransac, numpy_ransac, ransac_on_correspondences
+from hd2reg_ros.registration.global_match import (descriptor_matches, global_ransac, nearest_descriptor,
+                                                   numpy_ransac, ransac_on_correspondences)
 
 
 def _matches(seed: int, outlier_fraction: float, k: int = 800):
@@ -77,3 +78,16 @@ def test_alternatives_are_distinct_sorted_and_leave_the_best_unchanged():
     assert rte_m(many.alternatives[0].T_target_source, T_b) < 0.01
     sizes = [len(m.inliers) for m in [many, *many.alternatives]]
     assert sizes == sorted(sizes, reverse=True)
+
+
+def test_nearest_descriptor_equals_brute_force():
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(300, 32))
+    r = rng.normal(size=(500, 32))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    brute = np.argmin(np.linalg.norm(q[:, None] - r[None], axis=2), axis=1)
+    np.testing.assert_array_equal(nearest_descriptor(q, r, chunk=128), brute)
+    pairs = descriptor_matches(q, r, mutual=True)
+    back = np.argmin(np.linalg.norm(r[:, None] - q[None], axis=2), axis=1)
+    assert all(back[t] == s and brute[s] == t for s, t in pairs)
