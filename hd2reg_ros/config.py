@@ -211,8 +211,8 @@ class HD2RegConfig(_Section):
     weighted_svd: bool = Field(True, description="weight the SVD by S^L * O of both points")
     refine: Literal["none", "gicp"] = Field("gicp", description="small_gicp GICP from the local stage's result "
                                                                 "('none': the paper's pipeline, SVD last)")
-    gicp_neighbors: int = Field(20, ge=5, description="neighbours of each GICP covariance (small_gicp's default "
-                                                      "10 leaves 16-beam rings' covariances near-degenerate: "
+    gicp_neighbors: int = Field(20, ge=5, description="neighbours of each GICP covariance and normal (small_gicp's "
+                                                      "default 10 leaves 16-beam rings' covariances near-degenerate: "
                                                       "scripts/bench_sensors.py, docs/SENSORS.md)")
     network_points: int = Field(6000, ge=0, description="layer-0 point budget of the network: a cloud with more "
                                                         "points at the model's voxel goes through the network at "

@@ -295,7 +295,8 @@ class HD2RegRegistrar:
         for frame in (source, target):
             if frame.surface is None:
                 frame.surface = self.surface(frame.points if frame.geometry is None else frame.geometry)
-            _ = frame.surface.normals  # built here so that the "normals" timing holds them
+            # Built here so that the "normals" timing holds them (with the GICP covariances: one small_gicp pass).
+            _ = frame.surface.normals
         timings["normals"] = (time.perf_counter() - t0) * 1e3
         result = self.register_features(source.points, target.points, fs, ft, initial_guess=initial_guess,
                                         source_surface=source.surface, target_surface=target.surface)
@@ -305,8 +306,8 @@ class HD2RegRegistrar:
     # -- matching (no network) ------------------------------------------------------------------------------------
     def surface(self, points: np.ndarray) -> Surface:
         """The lazily built normals / trees / GICP covariances of voxelised points (``registration/surface.py``)."""
-        return Surface(points, normal_radius=3.0 * self.model_config.first_voxel,
-                       threads=self.config.registration.threads, gicp_neighbors=self.config.hd2reg.gicp_neighbors)
+        return Surface(points, threads=self.config.registration.threads,
+                       gicp_neighbors=self.config.hd2reg.gicp_neighbors)
 
     @single_threaded_blas()
     def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict,

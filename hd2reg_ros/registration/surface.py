@@ -7,12 +7,16 @@ every call (downsampling, covariances, tree); built here once, a frame
 that is a target in one odometry step and a source in the next prepares each of them once, and the prior
 cross-check's second GICP prepares nothing.
 
-Normals come from Open3D's tensor API (the same hybrid radius / 30-neighbour estimate as the legacy one:
-test/registration/test_surface.py); covariances are small_gicp's own, from ``gicp_neighbors`` neighbours
-(``hd2reg.gicp_neighbors``, 20): small_gicp's default of 10 on a 16-beam scan voxelised at 0.3 m takes most
-neighbours from one ring, a near-degenerate covariance that leaves GICP's rotation tenths of a degree off
-(docs/SENSORS.md: 16-beam pairs within 0.5 deg / 0.2 m, 79 % with 10 neighbours and the previous acceptance,
-100 % now).
+Normals and covariances come from one pass of small_gicp (``estimate_normals_covariances``: the same
+``gicp_neighbors`` nearest neighbours, 20 by default, give each point its covariance and, as its smallest
+eigenvector, its normal). Open3D's hybrid radius / 30-neighbour normals cost a second neighbour search per cloud
+(~16 ms of a 12k-point cloud, the ``normals`` stage of ``scripts/bench_registration.py --stages``); with the
+acceptance thresholds as shipped, ``scripts/calibrate_acceptance.py`` gave the same false accepts on both
+(one 5.3 deg Livox-style pose on the calibration seeds, none on the report seeds) and fewer false rejects with
+these (0 of 4 right 20-40 m calibration pairs refused instead of 2). Small_gicp's default of 10 neighbours on a
+16-beam scan voxelised at 0.3 m takes most neighbours from one ring, a near-degenerate covariance that leaves
+GICP's rotation tenths of a degree off (docs/SENSORS.md: 16-beam pairs within 0.5 deg / 0.2 m, 79 % with 10
+neighbours and the previous acceptance, 100 % with 20).
 """
 
 from __future__ import annotations
@@ -24,33 +28,26 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-NORMAL_MAX_NN = 30
-
 
 class Surface:
     """Normals, kd-tree and GICP covariances of one voxelised cloud, each built on first use.
 
     Args:
         points: (N, 3) float64 voxelised points, sensor frame.
-        normal_radius: search radius of the normal estimate [m].
         threads: worker threads of small_gicp (0 = every core).
-        gicp_neighbors: neighbours of each GICP covariance.
+        gicp_neighbors: neighbours of each covariance and normal.
     """
 
-    def __init__(self, points: np.ndarray, normal_radius: float, threads: int = 0, gicp_neighbors: int = 20) -> None:
+    def __init__(self, points: np.ndarray, threads: int = 0, gicp_neighbors: int = 20) -> None:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
-        self.normal_radius = float(normal_radius)
         self.gicp_neighbors = int(gicp_neighbors)
         self.threads = int(threads) if threads and threads > 0 else (os.cpu_count() or 1)
 
     @cached_property
     def normals(self) -> np.ndarray:
-        """(N, 3) unit normals (sign arbitrary)."""
-        import open3d as o3d
-
-        cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(self.points))
-        cloud.estimate_normals(max_nn=NORMAL_MAX_NN, radius=self.normal_radius)
-        return cloud.point.normals.numpy()
+        """(N, 3) unit normals (sign arbitrary), from the neighbourhoods of the GICP covariances."""
+        cloud, _ = self.gicp
+        return np.ascontiguousarray(cloud.normals()[:, :3])
 
     @cached_property
     def tree(self) -> cKDTree:
@@ -59,12 +56,13 @@ class Surface:
 
     @cached_property
     def gicp(self) -> tuple[Any, Any]:
-        """(small_gicp.PointCloud with covariances, small_gicp.KdTree) of the points."""
+        """(small_gicp.PointCloud with normals and covariances, small_gicp.KdTree) of the points."""
         import small_gicp
 
         cloud = small_gicp.PointCloud(self.points)
         tree = small_gicp.KdTree(cloud, num_threads=self.threads)
-        small_gicp.estimate_covariances(cloud, tree, num_neighbors=self.gicp_neighbors, num_threads=self.threads)
+        small_gicp.estimate_normals_covariances(cloud, tree, num_neighbors=self.gicp_neighbors,
+                                                num_threads=self.threads)
         return cloud, tree
 
 

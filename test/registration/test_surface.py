@@ -18,13 +18,21 @@ def _clouds():
     return src, tgt, T
 
 
-def test_normals_are_open3d_hybrid_normals_and_built_once():
+def test_normals_are_the_covariances_smallest_eigenvectors_and_built_once():
     _, tgt, _ = _clouds()
-    surface = Surface(tgt, normal_radius=0.9)
+    surface = Surface(tgt, gicp_neighbors=20)
+    cloud, _ = surface.gicp
+    covs = np.asarray(cloud.covs())[:, :3, :3]
+    # The normal is the least-variance direction of the same neighbourhood as the GICP covariance.
+    smallest = np.linalg.eigh(covs)[1][:, :, 0]
+    cos = np.abs(np.einsum("ij,ij->i", surface.normals, smallest))
+    assert surface.normals.shape == tgt.shape and cos.min() > 0.999
+    np.testing.assert_allclose(np.linalg.norm(surface.normals, axis=1), 1.0, atol=1e-6)
+    # On the scene's planes they agree with Open3D's hybrid radius normals almost everywhere.
     legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
     legacy.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.9, max_nn=30))
-    cos = np.abs(np.einsum("ij,ij->i", surface.normals, np.asarray(legacy.normals)))
-    assert surface.normals.shape == tgt.shape and cos.min() > 0.9999
+    agree = np.abs(np.einsum("ij,ij->i", surface.normals, np.asarray(legacy.normals))) > np.cos(np.radians(30))
+    assert agree.mean() > 0.9
     assert surface.normals is surface.normals and surface.gicp is surface.gicp and surface.tree is surface.tree
 
 
@@ -33,8 +41,8 @@ def test_gicp_on_the_cached_surfaces_equals_small_gicp_on_raw_arrays():
     start = random_transform(np.random.default_rng(4), max_angle_deg=1.0, max_translation=0.2) @ T
     raw = small_gicp.align(tgt, src, init_T_target_source=start, registration_type="GICP",
                            downsampling_resolution=0.3, max_correspondence_distance=0.6, num_threads=2)
-    cached = gicp_align(Surface(src, 0.9, threads=2, gicp_neighbors=10), Surface(tgt, 0.9, threads=2,
-                                                                               gicp_neighbors=10), start, 0.6)
+    cached = gicp_align(Surface(src, threads=2, gicp_neighbors=10), Surface(tgt, threads=2, gicp_neighbors=10),
+                        start, 0.6)
     assert raw.converged
     # small_gicp re-voxelises already voxelised points on its own grid: a few points may merge, hence not exact.
     assert np.abs(cached - np.asarray(raw.T_target_source)).max() < 1e-3
