@@ -148,8 +148,7 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
         T = T[np.all(np.einsum("bni,bni->bn", own, own) < d2, axis=1)]
         if not len(T):
             continue
-        res = np.einsum("bij,kj->bki", T[:, :3, :3], P) + T[:, None, :3, 3] - Q[None]
-        counts = np.count_nonzero(np.einsum("bki,bki->bk", res, res) < d2, axis=1)
+        counts = _inlier_counts(T, P, Q, d2)
         top = int(np.argmax(counts))
         if hypotheses > 1:
             pool += _distinct_in_batch(T, counts, hypotheses, 2.0 * distance)
@@ -208,6 +207,17 @@ def _alternatives(best_T: np.ndarray, pool: list[tuple[int, np.ndarray]], count:
                 kept.append(match.T_target_source)
                 out.append(match)
     return out
+
+
+def _inlier_counts(T: np.ndarray, P: np.ndarray, Q: np.ndarray, d2: float) -> np.ndarray:
+    """(b,) correspondences (P_k, Q_k) that each of the (b, 4, 4) hypotheses T maps within sqrt(d2) of each other.
+
+    All rotations in one (K, 3) x (3, 3b) product: a 3-operand einsum over (b, K, 3) does not reach BLAS and was
+    ~6x slower, which mattered on consecutive frames, where hundreds of samples per round pass the checks."""
+    b = len(T)
+    rotations = T[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * b)  # column (h, i) holds row i of R_h
+    res = (P @ rotations).reshape(len(P), b, 3) + T[None, :, :3, 3] - Q[:, None, :]
+    return np.count_nonzero(np.einsum("kbi,kbi->kb", res, res) < d2, axis=0)
 
 
 def _inliers(T: np.ndarray, P: np.ndarray, Q: np.ndarray, distance: float) -> np.ndarray:

@@ -28,29 +28,47 @@ class LocalMatch:
 
 
 def local_cell_matches(src: np.ndarray, tgt: np.ndarray, f_src: np.ndarray, f_tgt: np.ndarray,
-                       anchors: np.ndarray, T_coarse: np.ndarray, cell_radius: float, gate: float) -> np.ndarray:
+                       anchors: np.ndarray, T_coarse: np.ndarray, cell_radius: float, gate: float,
+                       chunk: int = 64) -> np.ndarray:
     """(P, 2) unique (source, target) index pairs from descriptor matching inside the cells of ``anchors``.
 
     src (N, 3), tgt (M, 3) in their own frames; f_src (N, C), f_tgt (M, C) unit F^L; anchors (A, 2) indices into
-    src/tgt of the coarse inlier correspondences; T_coarse (4, 4) target <- source.
+    src/tgt of the coarse inlier correspondences; T_coarse (4, 4) target <- source. Cells are matched ``chunk``
+    at a time, padded to the largest of the chunk: consecutive frames have hundreds of coarse inliers, and a
+    Python loop over their cells cost ~30 ms a pair where the batched products cost a few.
     """
     if len(anchors) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     src_cells = cKDTree(src).query_ball_point(src[anchors[:, 0]], cell_radius)
     tgt_cells = cKDTree(tgt).query_ball_point(tgt[anchors[:, 1]], cell_radius)
-    src_warped = transform_points(T_coarse, src)
-    found = []
-    for s_idx, t_idx in zip(src_cells, tgt_cells):
-        if not s_idx or not t_idx:
-            continue
-        s_idx, t_idx = np.asarray(s_idx), np.asarray(t_idx)
-        # Unit descriptors: nearest by L2 == largest inner product.
-        best = t_idx[np.argmax(f_src[s_idx] @ f_tgt[t_idx].T, axis=1)]
-        keep = np.linalg.norm(src_warped[s_idx] - tgt[best], axis=1) < gate
-        found.append(np.column_stack([s_idx[keep], best[keep]]))
-    if not found:
+    cells = [(s, t) for s, t in zip(src_cells, tgt_cells) if s and t]
+    if not cells:
         return np.zeros((0, 2), dtype=np.int64)
+    src_warped = transform_points(T_coarse, src)
+    f_src, f_tgt = np.asarray(f_src, dtype=np.float32), np.asarray(f_tgt, dtype=np.float32)
+    found = []
+    for a in range(0, len(cells), chunk):
+        s_idx, s_ok = _padded([c[0] for c in cells[a:a + chunk]])
+        t_idx, t_ok = _padded([c[1] for c in cells[a:a + chunk]])
+        # Every cell's (S, T) descriptor products in one batched product; unit descriptors: nearest by L2 ==
+        # largest inner product. Padding columns never win, padding rows are dropped.
+        sim = np.matmul(f_src[s_idx], f_tgt[t_idx].transpose(0, 2, 1))
+        sim[~np.broadcast_to(t_ok[:, None, :], sim.shape)] = -np.inf
+        best = np.take_along_axis(t_idx, np.argmax(sim, axis=2), axis=1)  # (cells, S)
+        keep = s_ok & (np.linalg.norm(src_warped[s_idx] - tgt[best], axis=2) < gate)
+        found.append(np.column_stack([s_idx[keep], best[keep]]))
     return np.unique(np.concatenate(found).astype(np.int64), axis=0)
+
+
+def _padded(lists: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Index lists -> (L, width) int64 matrix padded with the first index of each row, and its validity mask."""
+    width = max(len(v) for v in lists)
+    out = np.empty((len(lists), width), dtype=np.int64)
+    ok = np.zeros((len(lists), width), dtype=bool)
+    for row, v in enumerate(lists):
+        out[row, :len(v)], out[row, len(v):] = v, v[0]
+        ok[row, :len(v)] = True
+    return out, ok
 
 
 def fine_alignment(src: np.ndarray, tgt: np.ndarray, pairs: np.ndarray, scores: np.ndarray, T_coarse: np.ndarray,
