@@ -231,7 +231,9 @@ class RegistrationConfig(_Section):
     seed: int = Field(0, ge=0, description="seed of every random choice (RANSAC sampling)")
     threads: int = Field(0, ge=0, description="CPU threads of the hd2reg backend: neighbour searches, the "
                                               "network (torch, process-wide) and GICP (0 = every core, torch "
-                                              "keeps its default); the fpfh backend runs on Open3D's own pool")
+                                              "keeps its default; numpy's BLAS runs on one thread with this "
+                                              "backend, process-wide: registration/threadpools.py); the fpfh "
+                                              "backend runs on Open3D's own pool")
 
 
 class AcceptanceConfig(_Section):

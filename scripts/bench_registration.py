@@ -267,8 +267,9 @@ def stages_markdown(now: dict, before: dict | None) -> list[str]:
     lines.append("| `hd2reg register` peak RSS MB | " + " | ".join(
         f"{run['cli_peak_rss_mb']:.0f}" for _, run in runs) + " |")
     lines += ["", "RR: RRE < 5 deg and RTE < 2 m. Stage keys are `RegistrationResult.timings_ms`: matching (keypoint "
-              "sampling and F^H nearest neighbours) is part of global (matching + coarse RANSAC); '-' where that "
-              "run did not time the stage.", ""]
+              "sampling and F^H nearest neighbours) is part of global (matching + coarse RANSAC); normals holds "
+              "the clouds' surfaces (normals, and since e795f57 the GICP covariances of the same small_gicp pass, "
+              "which refine held before); '-' where that run did not time the stage.", ""]
     return lines
 
 

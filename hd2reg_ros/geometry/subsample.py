@@ -29,13 +29,13 @@ def grid_subsample(points: np.ndarray, voxel: float,
     Returns:
         (M, 3) float64 barycentres, or ``((M, 3), (M, C) float64)`` when ``features`` is given.
     """
-    points = np.asarray(points, dtype=np.float64)
+    points = np.ascontiguousarray(points, dtype=np.float64)  # torch.from_numpy takes no negative strides
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N, 3), got {points.shape}")
     if not (np.isfinite(voxel) and voxel > 0):
         raise ValueError(f"voxel must be a positive finite size, got {voxel}")
     if features is not None:
-        features = np.asarray(features, dtype=np.float64)
+        features = np.ascontiguousarray(features, dtype=np.float64)
         if features.ndim == 1:
             features = features[:, None]
         if features.ndim != 2 or len(features) != len(points):

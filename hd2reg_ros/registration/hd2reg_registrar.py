@@ -39,7 +39,7 @@ from .global_match import descriptor_matches, global_ransac, sample_by_score
 from .local_match import fine_alignment, local_cell_matches
 from .result import RegistrationResult
 from .surface import Surface, gicp_align
-from .threadpools import single_threaded_blas
+from .threadpools import limit_blas_threads
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "hd2reg_lidar.pt"
 
@@ -79,7 +79,9 @@ class HD2RegRegistrar:
 
     def __init__(self, config: Config | None = None, model=None, model_config=None):
         """Loads ``config.hd2reg.checkpoint`` (or the shipped model) unless a model is given. With only a
-        ``model_config`` (no model) the registrar does matching only: ``register_features``."""
+        ``model_config`` (no model) the registrar does matching only: ``register_features``. numpy's BLAS runs on
+        one thread from here on (``registration/threadpools.py``)."""
+        limit_blas_threads()
         self.config = config or Config()
         self.device = None
         if model is None and model_config is None:
@@ -124,10 +126,10 @@ class HD2RegRegistrar:
         steps = int(round((self.config.hd2reg.max_voxel_scale - 1.0) * 3.0, 6))
         return [1.0 + k / 3.0 for k in range(steps + 1)]
 
-    @single_threaded_blas()
     def prepare(self, xyz: np.ndarray) -> HD2RegFrame:
         """Voxelise (at the model's voxel, and coarser for the network where the cloud is over the point budget);
         with a per-cloud encoder also build the cloud's pyramid and run the encoder once."""
+        limit_blas_threads()
         t0 = time.perf_counter()
         geometry = grid_subsample(np.asarray(xyz, dtype=np.float64), self.model_config.first_voxel)
         scale, points = self._network_voxel(geometry)
@@ -250,7 +252,6 @@ class HD2RegRegistrar:
         """source_xyz, target_xyz: (N, 3) sensor frames. Returns T_target_source."""
         return self.register_prepared(self.prepare(source_xyz), self.prepare(target_xyz), initial_guess)
 
-    @single_threaded_blas()
     def register_prepared(self, source: HD2RegFrame, target: HD2RegFrame,
                           initial_guess: np.ndarray | None = None) -> RegistrationResult:
         """source, target: prepared frames. ``initial_guess`` (T_target_source, e.g. the motion prior) only
@@ -260,6 +261,7 @@ class HD2RegRegistrar:
         the model's voxel: the budget buys time on the pairs that register, never a refusal the model's voxel
         would not give (``counts['voxel_scale']``: the scale of the result; ``timings_ms['coarse_attempt']``:
         the failed attempt's time)."""
+        limit_blas_threads()
         t0 = time.perf_counter()
         scale = self._same_voxel(source, target)
         result = self._register_at_scale(source, target, initial_guess)
@@ -309,7 +311,6 @@ class HD2RegRegistrar:
         return Surface(points, threads=self.config.registration.threads,
                        gicp_neighbors=self.config.hd2reg.gicp_neighbors)
 
-    @single_threaded_blas()
     def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict,
                           initial_guess: np.ndarray | None = None, source_surface: Surface | None = None,
                           target_surface: Surface | None = None) -> RegistrationResult:
@@ -324,6 +325,7 @@ class HD2RegRegistrar:
         acceptance evidence (``registration/acceptance.py``) and fails with an ``"acceptance: ..."`` reason when
         a test fails.
         """
+        limit_blas_threads()
         c = self.config.hd2reg
         rng = np.random.default_rng(self.config.registration.seed)
         timings: dict[str, float] = {}

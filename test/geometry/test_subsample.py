@@ -66,3 +66,14 @@ def test_one_point_per_cell_and_edge_cases(rng):
         grid_subsample(pts[:, :2], 1.0)
     with pytest.raises(ValueError):
         grid_subsample(pts, 1.0, np.zeros((3, 2)))
+
+
+def test_views_with_negative_strides_and_features_are_accepted():
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-5, 5, (500, 4))
+    reversed_view = pts[::-1, :3]
+    sub, feat = grid_subsample(reversed_view, 1.0, features=pts[::-1, 3])
+    ref, ref_feat = grid_subsample(np.ascontiguousarray(reversed_view), 1.0, features=pts[::-1, 3].copy())
+    np.testing.assert_allclose(sub, ref)
+    np.testing.assert_allclose(feat, ref_feat)
+    assert feat.shape == (len(sub), 1)

@@ -1,33 +1,26 @@
-"""numpy's BLAS runs on one thread inside a registration and gets its thread count back after it."""
+"""numpy's BLAS runs on one thread once the hd2reg backend has registered; torch's pool is left to its key."""
+
+import threading
 
 import numpy as np
 import torch
-from threadpoolctl import threadpool_info
+from threadpoolctl import ThreadpoolController, threadpool_info
 
 from hd2reg_ros.config import Config, ModelConfig
 from hd2reg_ros.model.hd2reg import HD2RegNet
 from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
-from hd2reg_ros.registration.threadpools import single_threaded_blas
+from hd2reg_ros.registration.threadpools import limit_blas_threads
 
 
 def _blas_threads() -> list[int]:
     return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
 
 
-def test_the_blas_limit_holds_inside_restores_after_and_leaves_torch_alone():
-    before, torch_before = _blas_threads(), torch.get_num_threads()
-    assert before, "numpy's BLAS is not visible to threadpoolctl"
-    try:
-        with single_threaded_blas():
-            assert set(_blas_threads()) == {1}
-            torch.set_num_threads(1)  # what registration.threads does inside a registration
-        assert _blas_threads() == before
-        assert torch.get_num_threads() == 1  # the OpenMP pool is not restored over the key's setting
-    finally:
-        torch.set_num_threads(torch_before)
+def _set_blas(n: int) -> None:
+    ThreadpoolController().select(user_api="blas").limit(limits=n)
 
 
-def test_a_registration_runs_with_one_blas_thread(monkeypatch):
+def test_a_registration_runs_with_one_blas_thread_and_leaves_torch_alone(monkeypatch):
     import hd2reg_ros.registration.hd2reg_registrar as module
 
     seen = []
@@ -38,10 +31,31 @@ def test_a_registration_runs_with_one_blas_thread(monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(module, "descriptor_matches", spy)
-    mc = ModelConfig.lidar(neighbor_limits=[20, 20, 20, 20])
-    registrar = HD2RegRegistrar(Config(), model=HD2RegNet(mc).eval(), model_config=mc)
-    cloud = np.random.default_rng(0).uniform(-20, 20, (3000, 3))
-    before = _blas_threads()
-    registrar.register(cloud, cloud + 0.1)
-    assert seen and all(set(s) == {1} for s in seen)
-    assert _blas_threads() == before
+    torch_before = torch.get_num_threads()
+    _set_blas(2)
+    try:
+        mc = ModelConfig.lidar(neighbor_limits=[20, 20, 20, 20])
+        registrar = HD2RegRegistrar(Config(), model=HD2RegNet(mc).eval(), model_config=mc)
+        cloud = np.random.default_rng(0).uniform(-20, 20, (3000, 3))
+        registrar.register(cloud, cloud + 0.1)
+        assert seen and all(set(s) == {1} for s in seen)
+        assert torch.get_num_threads() == torch_before
+    finally:
+        _set_blas(2)
+
+
+def test_a_registrar_limits_blas_when_built_and_the_limit_holds_in_other_threads():
+    """The node builds its registrar and registers in a worker thread: the limit set at construction holds there."""
+    _set_blas(2)
+    seen = {}
+    try:
+        mc = ModelConfig.lidar(neighbor_limits=[20, 20, 20, 20])
+        HD2RegRegistrar(Config(), model=HD2RegNet(mc).eval(), model_config=mc)
+        worker = threading.Thread(target=lambda: seen.setdefault("worker", _blas_threads()))
+        worker.start()
+        worker.join(10)
+        assert set(seen["worker"]) == {1} and set(_blas_threads()) == {1}
+        limit_blas_threads()  # idempotent
+        assert set(_blas_threads()) == {1}
+    finally:
+        _set_blas(2)
