@@ -2,9 +2,10 @@
 
 numpy's OpenBLAS (pthreads) leaves its worker threads spinning for a while after every matrix product; on a
 machine with few cores they take the cores from the C++ stages that follow (small_gicp's covariances and GICP,
-Open3D's searches), which then run about 2x slower: on the 17 held-out KITTI-protocol pairs of
-``scripts/bench_registration.py --stages`` (2 cores) the refine stage went 68 -> 36 ms and a pair 442 -> 404 ms
-with one BLAS thread, every other stage unchanged (the FPFH baseline, which does little BLAS, unchanged too).
+Open3D's searches), which then run about 2x slower. On the 17 held-out KITTI-protocol pairs of
+``scripts/bench_registration.py --stages`` (2 cores) an A/B in one process (a throwaway script alternating pairs
+with and without the limit) gave refine 68 -> 36 ms and a pair 442 -> 404 ms, every other stage unchanged (the
+FPFH baseline, which does little BLAS, unchanged too); docs/PERFORMANCE.md has the stage table with it.
 The products the pipeline does in numpy (F^H nearest neighbours, RANSAC scoring, 3x3 SVDs) are small enough for
 one thread.
 
