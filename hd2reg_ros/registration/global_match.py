@@ -33,13 +33,15 @@ def sample_by_score(score: np.ndarray, count: int, rng: np.random.Generator) -> 
     return np.sort(rng.choice(n, count, replace=False, p=p / p.sum()))
 
 
-def nearest_descriptor(queries: np.ndarray, refs: np.ndarray, chunk: int = 4096) -> np.ndarray:
+def nearest_descriptor(queries: np.ndarray, refs: np.ndarray, chunk: int = 256) -> np.ndarray:
     """(Q,) index of each query's nearest reference descriptor (L2), by matrix products in row chunks.
 
     argmin_j |q - r_j|^2 = argmax_j (q.r_j - |r_j|^2 / 2), and with the augmented rows [q, 1] and
     [r_j, -|r_j|^2 / 2] that is one BLAS product and an argmax per chunk, in float32 (a ranking of unit
-    descriptors), with no (Q, R) temporaries besides the product: 2000 x 2000 keypoints in ~6 ms, where
-    forming |r|^2 - 2 q.r took ~15 ms. A kd-tree in descriptor dimensions (32+) visits most of its leaves."""
+    descriptors), with no (Q, R) temporaries besides the product; forming |r|^2 - 2 q.r took ~2x as long. Chunks
+    of 256 rows keep each (256, R) product in cache for its argmax: for 2000 x 2000 keypoints 6.2 ms, where one
+    chunk of all rows (a 16 MB product written to memory and read back) took 11.6 (a throwaway timing, one BLAS
+    thread). A kd-tree in descriptor dimensions (32+) visits most of its leaves."""
     queries, refs = np.asarray(queries, dtype=np.float32), np.asarray(refs, dtype=np.float32)
     q_aug = np.hstack([queries, np.ones((len(queries), 1), dtype=np.float32)])
     r_aug = np.hstack([refs, -0.5 * np.einsum("ij,ij->i", refs, refs)[:, None]]).T.copy()
@@ -134,17 +136,19 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
         batch = min(2 * batch, max_batch)
         idx = rng.integers(0, k, size=(b, ransac_n))
         done += b
-        ps, qs = P[idx], Q[idx]  # (b, n, 3)
-        ls = np.linalg.norm(ps[:, i] - ps[:, j], axis=2)
-        lt = np.linalg.norm(qs[:, i] - qs[:, j], axis=2)
-        # Samples with a repeated correspondence fail here too (a zero edge is not >= 0.9 of a non-zero one,
-        # and an all-zero one is rejected by ls > 0).
-        ok = np.all((ls >= edge_ratio * lt) & (lt >= edge_ratio * ls) & (ls > 0), axis=1)
-        if not ok.any():
+        # One edge at a time, each on the samples that passed the ones before: with a few % inliers ~9 in 10
+        # samples fail the first, so the others cost a tenth (the same samples pass as with every edge of every
+        # sample at once, ~1.7x slower per call). Samples with a repeated correspondence fail here too (a zero edge
+        # is not >= 0.9 of a non-zero one, and an all-zero one is rejected by ls > 0).
+        for a, c in zip(i, j):
+            ls, lt = _edge_lengths(P, idx[:, a], idx[:, c]), _edge_lengths(Q, idx[:, a], idx[:, c])
+            idx = idx[(ls >= edge_ratio * lt) & (lt >= edge_ratio * ls) & (ls > 0)]
+        if not len(idx):
             continue
-        T = batched_kabsch(ps[ok], qs[ok])
+        ps, qs = P[idx], Q[idx]  # (b', n, 3)
+        T = batched_kabsch(ps, qs)
         # Each sample's own points must land within the distance (Open3D's distance checker).
-        own = np.einsum("bij,bnj->bni", T[:, :3, :3], ps[ok]) + T[:, None, :3, 3] - qs[ok]
+        own = np.einsum("bij,bnj->bni", T[:, :3, :3], ps) + T[:, None, :3, 3] - qs
         T = T[np.all(np.einsum("bni,bni->bn", own, own) < d2, axis=1)]
         if not len(T):
             continue
@@ -163,6 +167,12 @@ def numpy_ransac(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: np.ndarray, di
 
 
 DISTINCT_DEG = 5.0  # hypotheses closer than this (and 2x the inlier distance) are one hypothesis
+
+
+def _edge_lengths(X: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|X[a] - X[b]| row by row: the arithmetic of ``np.linalg.norm(..., axis=1)`` without its overhead."""
+    d = X[a] - X[b]
+    return np.sqrt(np.add.reduce(d * d, axis=1))
 
 
 def _distinct_from(T: np.ndarray, U: np.ndarray, max_m: float) -> np.ndarray:

@@ -47,3 +47,22 @@ def test_gicp_on_the_cached_surfaces_equals_small_gicp_on_raw_arrays():
     # small_gicp re-voxelises already voxelised points on its own grid: a few points may merge, hence not exact.
     assert np.abs(cached - np.asarray(raw.T_target_source)).max() < 1e-3
     assert np.abs(cached - T)[:3, 3].max() < 0.05
+
+
+def test_nearest_tree_answers_as_scipy_ckdtree():
+    """The acceptance's queries on small_gicp's kd-tree: scipy's distances, indices and misses (inf, len)."""
+    from scipy.spatial import cKDTree
+
+    src, tgt, _ = _clouds()
+    surface = Surface(tgt, threads=2)
+    queries = np.vstack([src, src[:50] + [40.0, 0.0, 0.0]])  # the shifted ones have no neighbour within the bound
+    for bound, workers in ((0.6, -1), (0.6, 1), (np.inf, 2)):
+        dist, idx = surface.tree.query(queries, distance_upper_bound=bound, workers=workers)
+        ref_dist, ref_idx = cKDTree(tgt).query(queries, distance_upper_bound=bound)
+        np.testing.assert_array_equal(np.isinf(dist), np.isinf(ref_dist))
+        np.testing.assert_allclose(dist[np.isfinite(dist)], ref_dist[np.isfinite(ref_dist)], atol=1e-9)
+        np.testing.assert_array_equal(idx, ref_idx)
+    assert np.isinf(surface.tree.query(src[:50] + [40.0, 0.0, 0.0], distance_upper_bound=0.6)[0]).all()
+    assert surface.tree.data is surface.points
+    dist, idx = surface.tree.query(np.zeros((0, 3)), distance_upper_bound=0.6)
+    assert dist.shape == idx.shape == (0,)
