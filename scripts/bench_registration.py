@@ -354,7 +354,18 @@ def main() -> None:
     if args.md:
         command = out.get("stages", {}).get("command") or \
             "python scripts/bench_registration.py " + " ".join(sys.argv[1:])
-        Path(args.md).write_text(markdown(out, command))
+        Path(args.md).write_text(markdown(out, command) + kept_history(Path(args.md)))
+
+
+HISTORY_HEADING = "## Earlier runs"
+
+
+def kept_history(md: Path) -> str:
+    """The hand-written ``## Earlier runs`` section of an existing --md file (from its heading to the end), so
+    that regenerating the tables keeps the record of earlier measurements; '' when there is none."""
+    text = md.read_text() if md.exists() else ""
+    at = text.find(HISTORY_HEADING)
+    return "" if at < 0 else "\n" + text[at:]
 
 
 if __name__ == "__main__":

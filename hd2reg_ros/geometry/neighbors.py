@@ -1,13 +1,17 @@
 """Radius neighbours in the KPConv format: a fixed-width index matrix padded with a shadow index.
 
 A radius search sorted by distance and truncated to ``limit`` is exactly a kNN with ``k = limit`` in which every
-hit farther than the radius becomes the shadow index. Open3D's hybrid search (``open3d.core.nns``: a radius-bounded
-kNN, nearest first, misses as -1) does that in one call and is ~1.5x faster than scipy's ``cKDTree.query`` with
-``distance_upper_bound`` on the pyramid's layers (``scripts/bench_registration.py --stages``); its index is built
-per radius, so :class:`RadiusIndex` keeps one for all the searches into the same supports at the same radius (a
-layer's conv neighbours and its pooling, the finer layer's upsampling). Open3D's search uses every core and takes
-no thread count, so a caller that asks for fewer threads (``workers`` >= 1 below the core count: the
-``registration.threads`` key) gets scipy's query with that many workers, the same result.
+hit farther than the radius becomes the shadow index. small_gicp's kd-tree (``KdTree.batch_knn_search``: nearest
+first, multi-threaded with a thread count, misses as the largest index and distance) does that in one call, with
+the same neighbour sets as Open3D's hybrid radius search on real scans (0.2 % of the entries, equidistant ones, in
+another order) and faster: 10.4 vs 14.8 ms for a pyramid's layer 0 (6.5k points, 31 neighbours), 3.8 vs 8.0 ms
+(scipy's cKDTree) for the one-nearest upsampling queries (a throwaway timing, session 11; the pyramid stage of
+``scripts/bench_registration.py --stages``). small_gicp is already the GICP stage's library, so the pyramid no
+longer imports Open3D (~1 s of a shell command's start-up). The order of equidistant neighbours is the tree's:
+training trajectories change with it (test/train/test_distributed.py compares runs bit for bit, both on this
+search).
+:class:`RadiusIndex` keeps one tree for all the searches into the same supports (a layer's conv neighbours and its
+pooling, the finer layer's upsampling).
 """
 
 from __future__ import annotations
@@ -42,18 +46,12 @@ class RadiusIndex:
         self.supports = _as_points("supports", supports)
         _check_radius(radius)
         self.radius, self.workers = float(radius), int(workers)
-        self._nns = self._tree = self._nearest = None
-        if not len(self.supports):
-            return
-        if 1 <= self.workers < (os.cpu_count() or 1):
-            from scipy.spatial import cKDTree
+        self.threads = self.workers if self.workers >= 1 else (os.cpu_count() or 1)
+        self._tree = None
+        if len(self.supports):
+            import small_gicp
 
-            self._tree = cKDTree(self.supports)
-        else:
-            import open3d as o3d
-
-            self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.supports))
-            self._nns.hybrid_index(self.radius)
+            self._tree = small_gicp.KdTree(small_gicp.PointCloud(self.supports), num_threads=self.threads)
 
     def query(self, queries: np.ndarray, limit: int) -> np.ndarray:
         """(Nq, limit) int64: the up-to-``limit`` nearest supports strictly within the radius, nearest first;
@@ -63,25 +61,11 @@ class RadiusIndex:
         limit, n_supports = int(limit), len(self.supports)
         if len(queries) == 0 or n_supports == 0:
             return np.full((len(queries), limit), n_supports, dtype=np.int64)
-        tree = self._tree
-        if tree is None and limit == 1:
-            # Open3D's hybrid search is slower than scipy's for a single nearest neighbour at a wide radius (the
-            # pyramid's upsampling).
-            if self._nearest is None:
-                from scipy.spatial import cKDTree
-
-                self._nearest = cKDTree(self.supports)
-            tree = self._nearest
-        if tree is not None:
-            _, idx = tree.query(queries, k=limit, distance_upper_bound=self.radius, workers=self.workers)
-            return np.asarray(idx, dtype=np.int64).reshape(len(queries), limit)  # k == 1 comes back as (Nq,)
-        import open3d as o3d
-
-        idx, dist2, _ = self._nns.hybrid_search(o3d.core.Tensor(queries), self.radius, limit)
-        idx, dist2 = idx.numpy().astype(np.int64), dist2.numpy()
-        # Strictly inside the radius, as the KPConv search and scipy's bound (Open3D's is inclusive).
-        idx[(idx < 0) | (dist2 >= self.radius ** 2)] = n_supports
-        return idx.reshape(len(queries), limit)
+        idx, dist2 = self._tree.batch_knn_search(queries, limit, num_threads=self.threads)
+        idx = np.asarray(idx).view(np.int64).reshape(len(queries), limit).copy()
+        # Strictly inside the radius, as the KPConv search; a miss comes back with the largest distance.
+        idx[np.asarray(dist2).reshape(len(queries), limit) >= self.radius ** 2] = n_supports
+        return idx
 
 
 def radius_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float, limit: int,
@@ -93,7 +77,7 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float, l
         supports: (Ns, 3) support points, same frame as the queries.
         radius: search radius in metres (a support at distance >= radius is a miss).
         limit: number of columns; queries with fewer hits are padded.
-        workers: threads (-1 or 0: every core, Open3D's search; else scipy's with that many).
+        workers: threads of the search (-1 or 0: every core).
 
     Returns:
         (Nq, limit) int64 indices into ``supports``; missing neighbours hold the shadow index ``Ns``.

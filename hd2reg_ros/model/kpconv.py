@@ -10,6 +10,12 @@ from torch import Tensor, nn
 
 # Coordinate of the shadow support appended after the real ones: far from every kernel point, so its influence is 0.
 SHADOW_COORD = 1e6
+# Up to this many input channels the aggregation runs channels-first, (c, Cin, H) @ (c, H, K), on the influences'
+# contiguous layout: for the finest layer's 1- and 8-channel convs the batched (c, K, H) @ (c, H, Cin) product
+# leaves most of each tiny GEMM idle and is 2-4x slower; from 16 channels on it is the faster of the two (a
+# throwaway timing of both at the pyramid's shapes: the shipped encoder 5-7 % faster, e.g. 142.7 -> 132.3 ms per
+# KITTI-size cloud in one process, alternating; the encoder stage of scripts/bench_registration.py --stages).
+CHANNELS_FIRST_MAX_CIN = 8
 
 
 class KPConv(nn.Module):
@@ -116,7 +122,11 @@ class KPConv(nn.Module):
         s_pad = torch.cat([s_pts.to(x.dtype), s_pts.new_full((1, 3), SHADOW_COORD, dtype=x.dtype)], dim=0)
         x_pad = torch.cat([x, x.new_zeros((1, self.in_dim))], dim=0)
         q_pts = q_pts.to(x.dtype)
-        weights = self.weights.to(x.dtype).reshape(self.num_kernel_points * self.in_dim, self.out_dim)
+        channels_first = self.in_dim <= CHANNELS_FIRST_MAX_CIN
+        weights = self.weights.to(x.dtype)
+        # Rows of the (K * Cin, Cout) matrix in the aggregation's order: (k, i) kernel-major, (i, k) channels-first.
+        weights = (weights.transpose(0, 1) if channels_first else weights).reshape(
+            self.num_kernel_points * self.in_dim, self.out_dim)
         if self.normalize_by_neighbors:
             # A neighbour counts when its feature row sums to > 0 (the shadow row is 0): identical to summing the
             # gathered (Nq, H, Cin) rows as the reference does, without materialising them.
@@ -142,7 +152,10 @@ class KPConv(nn.Module):
                 with torch.no_grad():
                     w = self.influences(q_pts[start:start + chunk], s_pad, inds)      # (c, K, H)
             feats = x_pad.index_select(0, inds.reshape(-1)).view(len(inds), n_h, self.in_dim)
-            aggregated = torch.bmm(w, feats).view(len(inds), -1)                      # (c, K * Cin)
+            if channels_first:
+                aggregated = torch.bmm(feats.transpose(1, 2), w.transpose(1, 2)).view(len(inds), -1)  # (c, Cin * K)
+            else:
+                aggregated = torch.bmm(w, feats).view(len(inds), -1)                  # (c, K * Cin)
             outputs.append(aggregated @ weights)                                      # (c, Cout)
         out = torch.cat(outputs, dim=0) if outputs else x.new_zeros((0, self.out_dim))
         if self.normalize_by_neighbors:

@@ -12,11 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
 
 from ..geometry.alignment import DegenerateConfigurationError, batched_kabsch, kabsch
-
-_reg = o3d.pipelines.registration
 
 
 def sample_by_score(score: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -79,6 +76,9 @@ def ransac_on_correspondences(src_pts: np.ndarray, tgt_pts: np.ndarray, pairs: n
                               seed: int = 0) -> GlobalMatch:
     """Correspondence RANSAC (Open3D) with edge-length and distance checks, then the inlier refit; points (K, 3)
     float64."""
+    import open3d as o3d  # deferred: ~1 s of import that the default (numpy) RANSAC does not need
+
+    _reg = o3d.pipelines.registration
     if len(pairs) < ransac_n:
         return GlobalMatch(np.eye(4), 0.0, np.zeros((0, 2), dtype=np.int64), len(pairs))
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(src_pts, dtype=np.float64)))

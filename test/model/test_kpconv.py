@@ -52,10 +52,12 @@ def small_case(rng):
 
 
 @pytest.mark.parametrize("normalize", [True, False])
-def test_matches_python_formula(small_case, normalize):
+@pytest.mark.parametrize("tiles", [1, 4])  # 3 input channels: channels-first aggregation; 12: kernel-major
+def test_matches_python_formula(small_case, normalize, tiles):
     q, s, nbr, x = small_case
+    x = np.tile(x, (1, tiles))  # row sums keep their signs
     kp = scaled_kernel_points(0.3, seed=3)
-    conv = KPConv(3, 4, kp, sigma=0.25, normalize_by_neighbors=normalize).double()
+    conv = KPConv(x.shape[1], 4, kp, sigma=0.25, normalize_by_neighbors=normalize).double()
     with torch.no_grad():
         got = conv(torch.from_numpy(q), torch.from_numpy(s), torch.from_numpy(nbr), torch.from_numpy(x))
     expected = reference_kpconv(q, s, nbr, x, kp.astype(np.float64), conv.weights.detach().numpy(), 0.25,

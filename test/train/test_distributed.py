@@ -7,8 +7,8 @@ how the weights move, which is what the checks compare:
 
 - one optimiser step of the 2-process run equals ``p0 - lr * (g_a + g_b)`` computed here from the two pairs'
   gradients at the same weights (gradient averaging, lr x W, the pairs each rank got);
-- over two epochs its mean loss per pair seen stays within 1 % of the single-process run's, while halving the
-  learning rate (what dropping the lr scaling would do per pair) moves a single-process run outside that band;
+- the whole run ends bit-identical to one process that sums the same pairs' gradients two at a time and steps at
+  twice the per-pair rate (without that scaling it does not);
 - only rank 0 writes (checkpoints load with weights_only=True), and an interrupted 2-process run resumed
   ends bit-identical to an uninterrupted one.
 """
@@ -28,7 +28,8 @@ import yaml
 
 from hd2reg_ros.config import TrainConfig
 from hd2reg_ros.train import distributed as ddp
-from hd2reg_ros.train.trainer import EpochSampler, Trainer
+from hd2reg_ros.model.checkpoint import load_checkpoint
+from hd2reg_ros.train.trainer import EpochSampler, Trainer, detector_weight
 
 REPO = Path(__file__).resolve().parents[2]
 RECIPE = {
@@ -158,8 +159,6 @@ def test_one_optimiser_step_sums_the_two_ranks_pairs(runs, tmp_path, restore_thr
     o = reference.config.optim
     expected = {n: p0[n] - o.lr * grads[n] - 2 * o.lr * o.weight_decay * p0[n] for n in p0}
 
-    from hd2reg_ros.model.checkpoint import load_checkpoint
-
     state = load_checkpoint(runs["first_step"])
     assert state["step"] == 2 and state["extra"]["world_size"] == 2
     moved = max(float((expected[n] - p0[n]).abs().max()) for n in p0)
@@ -172,33 +171,60 @@ def test_one_optimiser_step_sums_the_two_ranks_pairs(runs, tmp_path, restore_thr
     assert first["total"] == pytest.approx(np.mean(losses), rel=1e-6)
 
 
-def test_two_processes_follow_the_single_process_loss_curve_per_pair(runs, tmp_path, restore_threads) -> None:
-    """The mean training loss per pair seen: 2 processes against 1 on the same pairs in the same order.
+def accumulate_groups(out: Path, world: int, lr_scale: float) -> dict[str, torch.Tensor]:
+    """The recipe trained in this process the way ``world`` processes train it: each optimiser step sums the
+    gradients of the next ``world`` pairs of the single-process order (fewer at an epoch's end), divides by
+    ``world`` (DDP's average) and steps at ``lr_scale`` times the per-pair rate. Returns the final weights."""
+    config = recipe()
+    o = config.optim
+    trainer = Trainer(config, out, device="cpu", progress=False)
+    trainer._build(resume=False)
+    for group in trainer.optimizer.param_groups:
+        group["lr"] = o.lr * lr_scale
+    step = 0
+    while step < o.max_steps:
+        trainer.epoch = step // o.epoch_steps
+        weight = detector_weight(config.loss, trainer.epoch)
+        batches = list(trainer._loader(0, o.epoch_steps))
+        for g in range(0, len(batches), world):
+            trainer.optimizer.zero_grad(set_to_none=True)
+            for batch in batches[g:g + world]:
+                out = trainer.net(batch.pyramid, detach_detectors=config.loss.detach_detectors)
+                trainer.loss(batch.src, batch.tgt, batch.T_tgt_src, out, detector_weight=weight,
+                             generator=trainer.generator, correspondences=batch.correspondences)["total"].backward()
+            for p in trainer.model.parameters():
+                p.grad.div_(world)
+            trainer.optimizer.step()
+            step += len(batches[g:g + world])
+        trainer.scheduler.step()
+    return trainer.model.state_dict()
 
-    Per pair the two runs differ at O(lr^2) (W pairs move the weights in one step instead of W), a difference
-    whose sign changes from step to step; the mean over the run's pairs is the per-pair-seen comparison. Measured
-    here: +0.12 % (2 processes) against +2.8 % for a single-process run at half the learning rate, which is
-    what per pair a 2-process run without the lr scaling would be. The 1 % band lies between them, 8x above
-    the first and below the second, so dropping (or doubling) the scaling fails the test.
+
+def test_two_processes_train_as_one_process_summing_their_pairs_per_step(runs, tmp_path, restore_threads) -> None:
+    """The whole 2-process run (two epochs, short groups padded with zero weight, the detector warm-up, the lr
+    decay) ends on the weights of one process that sums the same pairs' gradients two at a time and steps at
+    twice the per-pair rate: bit for bit. With the step test above (such a step is two per-pair steps to first
+    order in lr) this is what "2 processes follow the single-process curve per pair seen" rests on.
+
+    Why weights and not the loss curve (this test compared the mean loss per pair within 1 % until session 12):
+    on this tiny recipe the training trajectory is chaotic. KPConv's neighbour-count normalisation counts a
+    neighbour when its feature row sums to > 0, a discontinuity its 2-channel convolutions cross often (with it
+    switched off the runs still part after a few pairs), so in throwaway runs of this recipe a relative change
+    of 1e-6 in the learning rate moved the mean loss of the 10 pairs by 2 % (lr 0.03: 4.006, 0.03 (1 + 1e-6):
+    3.922, half the rate: 4.117), and a float-level change of the network's arithmetic (the same KPConv sums in
+    another order) moved the 2-process run from +0.1 % to -0.8 % of the single-process one and the half-rate run
+    from +2.8 % to +0.8 %: a band on the loss cannot separate a right scaling from a wrong one here. Bitwise
+    equality can: dropping the lr scaling (or the averaging, or a group's pairs) changes the weights, which the
+    last line checks. docs/TRAINING.md has the curves at scale (scripts/bench_ddp.py).
     """
-    def mean_loss(run: Path) -> float:
-        steps = train_losses(run)
-        return sum(d["total"] * d.get("pairs", 1) for d in steps) / sum(d.get("pairs", 1) for d in steps)
-
-    lr = RECIPE["optim"]["lr"]
-    Trainer(recipe(), tmp_path / "single", device="cpu", progress=False).run()
-    Trainer(recipe(lr=lr / 2), tmp_path / "half", device="cpu", progress=False).run()
-    assert [d["step"] for d in train_losses(tmp_path / "single")] == list(range(1, TOTAL + 1))
-    # 5-pair epochs, 2 ranks: groups of 2, 2, 1 in each epoch.
-    assert [(d["step"], d["pairs"]) for d in train_losses(runs["straight"])] == [(2, 2), (4, 2), (5, 1), (7, 2),
-                                                                                 (9, 2), (10, 1)]
-    single = mean_loss(tmp_path / "single")
-    two = mean_loss(runs["straight"]) / single - 1.0
-    half = mean_loss(tmp_path / "half") / single - 1.0
-    print(f"mean loss per pair relative to the single-process run: 2 processes {two:+.4f}, "
-          f"single process at half the lr {half:+.4f}")
-    assert abs(two) < 0.01
-    assert half > 0.01
+    torch.set_num_threads(1)
+    two = load_checkpoint(runs["straight"] / "last.pt")["state_dict"]
+    summed = accumulate_groups(tmp_path / "summed", world=2, lr_scale=2.0)
+    assert two.keys() == summed.keys()
+    for name in two:
+        assert torch.equal(two[name], summed[name]), name
+    unscaled = accumulate_groups(tmp_path / "unscaled", world=2, lr_scale=1.0)
+    assert max(float((two[n] - unscaled[n]).abs().max()) for n in two if two[n].is_floating_point()) > 1e-3
 
 
 def test_only_rank_0_writes_and_checkpoints_load_weights_only(runs) -> None:
