@@ -57,7 +57,8 @@ class CountingRegistrar:
 ALL_PAIRS = "all held-out"
 
 
-def machine() -> str:
+def machine(device: str = "cpu") -> str:
+    """The machine in one line; ``device``: where the model ran (a CUDA device is named)."""
     cpu = "unknown CPU"
     try:
         for line in open("/proc/cpuinfo", encoding="utf-8"):
@@ -68,8 +69,10 @@ def machine() -> str:
         pass
     import torch
 
+    gpu = f"GPU {torch.cuda.get_device_name(0)} ({device} runs)" if device != "cpu" and torch.cuda.is_available() \
+        else "no GPU used"
     return (f"{cpu}, {os.cpu_count()} cores visible, torch {torch.__version__} ({torch.get_num_threads()} threads), "
-            f"Python {platform.python_version()}, no GPU used")
+            f"Python {platform.python_version()}, {gpu}")
 
 
 def _fmt(v, spec: str) -> str:

@@ -12,6 +12,11 @@ training trajectories change with it (test/train/test_distributed.py compares ru
 search).
 :class:`RadiusIndex` keeps one tree for all the searches into the same supports (a layer's conv neighbours and its
 pooling, the finer layer's upsampling).
+
+:func:`radius_neighbors_torch` answers the same query for tensors on any torch device, by brute force (a distance
+block per chunk of queries and a top-k): for a pyramid on a GPU (``hd2reg.device: cuda``), where no library here has
+a kd-tree and a layer's few thousand points make the full distance rows cheap. On the CPU the kd-tree is the
+faster of the two, so the pyramid uses it there.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import os
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 
 def _as_points(name: str, points: np.ndarray) -> np.ndarray:
@@ -66,6 +72,33 @@ class RadiusIndex:
         # Strictly inside the radius, as the KPConv search; a miss comes back with the largest distance.
         idx[np.asarray(dist2).reshape(len(queries), limit) >= self.radius ** 2] = n_supports
         return idx
+
+
+def radius_neighbors_torch(queries: torch.Tensor, supports: torch.Tensor, radius: float, limit: int,
+                           chunk_elements: int = 1 << 24) -> torch.Tensor:
+    """:meth:`RadiusIndex.query` for tensors on any device: (Nq, limit) int64 on the queries' device, the
+    up-to-``limit`` nearest supports strictly within ``radius``, nearest first, misses = ``len(supports)``.
+
+    Squared distances in float64 as |q|^2 + |s|^2 - 2 q.s (cancellation ~1e-11 m^2 at 100 m, far below any
+    radius), ``chunk_elements`` entries of the (chunk, Ns) block at a time. Equidistant supports may come in
+    another order than the kd-tree's."""
+    _check_radius(radius)
+    _check_limit(limit)
+    n_q, n_s, limit = len(queries), len(supports), int(limit)
+    out = torch.full((n_q, limit), n_s, dtype=torch.int64, device=queries.device)
+    if n_q == 0 or n_s == 0:
+        return out
+    q = queries.to(torch.float64)
+    s = supports.to(device=queries.device, dtype=torch.float64)
+    s_sq = s.square().sum(dim=1)
+    width = min(limit, n_s)
+    rows = max(1, int(chunk_elements) // n_s)
+    for a in range(0, n_q, rows):
+        qc = q[a:a + rows]
+        d2 = torch.addmm(s_sq[None, :] + qc.square().sum(dim=1, keepdim=True), qc, s.t(), alpha=-2.0)
+        dist2, idx = torch.topk(d2, width, dim=1, largest=False, sorted=True)
+        out[a:a + rows, :width] = idx.masked_fill_(dist2 >= radius ** 2, n_s)
+    return out
 
 
 def radius_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float, limit: int,

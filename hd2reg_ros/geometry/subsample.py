@@ -46,7 +46,38 @@ def grid_subsample(points: np.ndarray, voxel: float,
     if not np.all(np.isfinite(points)):
         raise ValueError("points contain NaN or inf")
 
-    p = torch.from_numpy(points)
+    inverse, counts = _cells(torch.from_numpy(points), voxel)
+
+    def cell_mean(values: np.ndarray) -> np.ndarray:
+        return _cell_mean(torch.from_numpy(values), inverse, counts).numpy()
+
+    sub_points = cell_mean(points)
+    if features is None:
+        return sub_points
+    return sub_points, cell_mean(features)
+
+
+def grid_subsample_tensor(points: torch.Tensor, voxel: float) -> torch.Tensor:
+    """:func:`grid_subsample` of a float64 (N, 3) tensor on its own device (the pyramid on a GPU): the same cells in
+    the same order; on the CPU the same values to the bit."""
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got {tuple(points.shape)}")
+    if not (np.isfinite(voxel) and voxel > 0):
+        raise ValueError(f"voxel must be a positive finite size, got {voxel}")
+    points = points.to(torch.float64)
+    if len(points) == 0:
+        return points.new_zeros((0, 3))
+    inverse, counts = _cells(points, voxel)
+    return _cell_mean(points, inverse, counts)
+
+
+def _cell_mean(values: torch.Tensor, inverse: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    sums = values.new_zeros((len(counts), values.shape[1]), dtype=torch.float64)
+    return sums.index_add_(0, inverse, values.to(torch.float64)) / counts
+
+
+def _cells(p: torch.Tensor, voxel: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N,) cell of every point (cells sorted by key, x-major) and (M, 1) float64 points per cell."""
     origin = torch.floor(p.min(dim=0).values / voxel) * voxel
     # Round-off can put a point at the minimum into cell -1; it belongs to cell 0.
     cells = torch.floor((p - origin) / voxel).to(torch.int64).clamp_min_(0)
@@ -57,14 +88,4 @@ def grid_subsample(points: np.ndarray, voxel: float,
         _, inverse, counts = torch.unique(keys, sorted=True, return_inverse=True, return_counts=True)
     else:
         _, inverse, counts = torch.unique(cells, dim=0, sorted=True, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    counts = counts.to(torch.float64)[:, None]
-
-    def cell_mean(values: np.ndarray) -> np.ndarray:
-        sums = torch.zeros((len(counts), values.shape[1]), dtype=torch.float64)
-        return (sums.index_add_(0, inverse, torch.from_numpy(values)) / counts).numpy()
-
-    sub_points = cell_mean(points)
-    if features is None:
-        return sub_points
-    return sub_points, cell_mean(features)
+    return inverse.reshape(-1), counts.to(torch.float64)[:, None]

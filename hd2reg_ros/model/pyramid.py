@@ -21,8 +21,8 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from hd2reg_ros.geometry.neighbors import RadiusIndex, radius_neighbors
-from hd2reg_ros.geometry.subsample import grid_subsample
+from hd2reg_ros.geometry.neighbors import RadiusIndex, radius_neighbors, radius_neighbors_torch
+from hd2reg_ros.geometry.subsample import grid_subsample, grid_subsample_tensor
 
 # ceil(4/3 * pi * (deform_radius + 1)^3) with deform_radius = 5.0 (3DMatch and KITTI configs): the reference's
 # histogram size and temporary neighbour cap during calibration.
@@ -120,7 +120,8 @@ def _empty_index() -> Tensor:
 
 
 def build_cloud_pyramid(points: np.ndarray | Tensor, num_layers: int, first_voxel: float, conv_radius: float,
-                        neighbor_limits: Sequence[int], workers: int = -1) -> Pyramid:
+                        neighbor_limits: Sequence[int], workers: int = -1,
+                        device: torch.device | str | None = None) -> Pyramid:
     """The pyramid of one cloud (``lengths[l] == (n_l,)``): what a frame contributes to any pair it is part of.
 
     Args:
@@ -130,15 +131,21 @@ def build_cloud_pyramid(points: np.ndarray | Tensor, num_layers: int, first_voxe
         conv_radius: r_l / dl_l (3DMatch 2.5, KITTI 4.25).
         neighbor_limits: at least L column counts; limit[l] caps conv, pool and upsample neighbours of layer l.
         workers: threads of the neighbour searches (-1: all cores; see geometry.neighbors).
+        device: None: on the host, kd-tree searches (CPU tensors; use ``.to(device)``). A torch device: built
+            there, subsampling and searches in torch (``radius_neighbors_torch``), for a model on a GPU; the same
+            layers and neighbour sets (equidistant neighbours may be ordered differently).
 
     Returns:
-        The :class:`Pyramid` (CPU tensors; use ``.to(device)``).
+        The :class:`Pyramid`.
     """
     if num_layers < 1:
         raise ValueError(f"num_layers must be >= 1, got {num_layers}")
     if len(neighbor_limits) < num_layers:
         raise ValueError(f"need {num_layers} neighbour limits, got {len(neighbor_limits)}")
     cloud = _as_cloud("points", points)
+    if device is not None:
+        return _build_cloud_pyramid_torch(torch.as_tensor(cloud, device=device), num_layers, first_voxel,
+                                          conv_radius, neighbor_limits)
     layer_points = [cloud]
     for layer in range(1, num_layers):
         layer_points.append(grid_subsample(layer_points[-1], layer_voxel(layer, first_voxel)))
@@ -159,6 +166,28 @@ def build_cloud_pyramid(points: np.ndarray | Tensor, num_layers: int, first_voxe
     return Pyramid(points=[torch.from_numpy(p.astype(np.float32)) for p in layer_points],
                    neighbors=neighbors, pools=pools, upsamples=upsamples,
                    lengths=[(len(p),) for p in layer_points])
+
+
+def _build_cloud_pyramid_torch(cloud: Tensor, num_layers: int, first_voxel: float, conv_radius: float,
+                               neighbor_limits: Sequence[int]) -> Pyramid:
+    """:func:`build_cloud_pyramid` in torch on ``cloud``'s device (float64 points, layer 0 given)."""
+    layer_points = [cloud]
+    for layer in range(1, num_layers):
+        layer_points.append(grid_subsample_tensor(layer_points[-1], layer_voxel(layer, first_voxel)))
+    radii = [layer_radius(layer, first_voxel, conv_radius) for layer in range(num_layers)]
+    empty = _empty_index().to(cloud.device)
+    neighbors, pools, upsamples = [], [], []
+    for layer in range(num_layers):
+        pts, limit = layer_points[layer], int(neighbor_limits[layer])
+        neighbors.append(radius_neighbors_torch(pts, pts, radii[layer], limit))
+        if layer + 1 < num_layers:
+            pools.append(radius_neighbors_torch(layer_points[layer + 1], pts, radii[layer], limit))
+            upsamples.append(radius_neighbors_torch(pts, layer_points[layer + 1], radii[layer + 1], 1))
+        else:
+            pools.append(empty)
+            upsamples.append(empty)
+    return Pyramid(points=[p.to(torch.float32) for p in layer_points], neighbors=neighbors, pools=pools,
+                   upsamples=upsamples, lengths=[(len(p),) for p in layer_points])
 
 
 def _stack_indices(a: Tensor, b: Tensor, a_supports: int, b_supports: int) -> Tensor:
@@ -184,31 +213,33 @@ def stack_pyramids(src: Pyramid, tgt: Pyramid) -> Pyramid:
     n_s = [src.num_points(l) for l in range(src.num_layers)]
     n_t = [tgt.num_points(l) for l in range(tgt.num_layers)]
     last = src.num_layers - 1
+    empty = _empty_index().to(src.points[0].device)
     return Pyramid(
         points=[torch.cat([a, b], dim=0) for a, b in zip(src.points, tgt.points)],
         neighbors=[_stack_indices(a, b, n_s[l], n_t[l]) for l, (a, b) in enumerate(zip(src.neighbors, tgt.neighbors))],
-        pools=[_stack_indices(a, b, n_s[l], n_t[l]) if l < last else _empty_index()
+        pools=[_stack_indices(a, b, n_s[l], n_t[l]) if l < last else empty
                for l, (a, b) in enumerate(zip(src.pools, tgt.pools))],
-        upsamples=[_stack_indices(a, b, n_s[l + 1], n_t[l + 1]) if l < last else _empty_index()
+        upsamples=[_stack_indices(a, b, n_s[l + 1], n_t[l + 1]) if l < last else empty
                    for l, (a, b) in enumerate(zip(src.upsamples, tgt.upsamples))],
         lengths=[(a, b) for a, b in zip(n_s, n_t)])
 
 
 def build_pyramid(src: np.ndarray | Tensor, tgt: np.ndarray | Tensor, num_layers: int, first_voxel: float,
-                  conv_radius: float, neighbor_limits: Sequence[int], workers: int = -1) -> Pyramid:
+                  conv_radius: float, neighbor_limits: Sequence[int], workers: int = -1,
+                  device: torch.device | str | None = None) -> Pyramid:
     """Points, conv neighbours, pools and upsamples of every layer for one pair (``lengths[l] == (n_src, n_tgt)``).
 
     Args:
         src: (N, 3) source points, already voxelised at ``first_voxel``.
         tgt: (M, 3) target points, same.
-        num_layers, first_voxel, conv_radius, neighbor_limits, workers: as in :func:`build_cloud_pyramid`.
+        num_layers, first_voxel, conv_radius, neighbor_limits, workers, device: as in :func:`build_cloud_pyramid`.
 
     Returns:
-        The :class:`Pyramid` (CPU tensors; use ``.to(device)``).
+        The :class:`Pyramid`.
     """
     return stack_pyramids(
-        build_cloud_pyramid(src, num_layers, first_voxel, conv_radius, neighbor_limits, workers),
-        build_cloud_pyramid(tgt, num_layers, first_voxel, conv_radius, neighbor_limits, workers))
+        build_cloud_pyramid(src, num_layers, first_voxel, conv_radius, neighbor_limits, workers, device),
+        build_cloud_pyramid(tgt, num_layers, first_voxel, conv_radius, neighbor_limits, workers, device))
 
 
 def neighbor_counts(points: np.ndarray, lengths: Sequence[int], radius: float, limit: int | None = None,

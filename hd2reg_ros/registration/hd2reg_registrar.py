@@ -116,6 +116,12 @@ class HD2RegRegistrar:
             torch.set_num_threads(threads)
 
     @property
+    def pyramid_device(self):
+        """Where pyramids are built: None (the host's kd-tree searches) for a model on the CPU, else the model's
+        device (torch searches there, no host-to-device copy of the index matrices)."""
+        return None if self.device is None or self.device.type == "cpu" else self.device
+
+    @property
     def min_points(self) -> int:
         """Voxelised points a cloud needs before registration is attempted."""
         return max(self.config.hd2reg.min_coarse_inliers * 4, 50)
@@ -169,6 +175,7 @@ class HD2RegRegistrar:
         """With a per-cloud encoder: the frame's pyramid and encoder features (timed into ``frame.timings_ms``)."""
         import torch
 
+        from ..model.device import synchronize
         from ..model.pyramid import build_cloud_pyramid
 
         if self.model is None or not self.model.encoder_is_per_cloud or len(frame.points) < self.min_points:
@@ -178,10 +185,13 @@ class HD2RegRegistrar:
         self._apply_torch_threads()
         t1 = time.perf_counter()
         frame.pyramid = build_cloud_pyramid(self._network_points(frame), mc.num_layers, mc.first_voxel,
-                                            mc.conv_radius, mc.neighbor_limits, self.workers).to(self.device)
+                                            mc.conv_radius, mc.neighbor_limits, self.workers,
+                                            self.pyramid_device).to(self.device)
+        synchronize(self.device)
         t2 = time.perf_counter()
         with torch.no_grad():
             frame.encoding = self.model.encode(frame.pyramid)
+        synchronize(self.device)
         for key, ms in (("pyramid", (t2 - t1) * 1e3), ("encoder", (time.perf_counter() - t2) * 1e3)):
             frame.timings_ms[key] = frame.timings_ms.get(key, 0.0) + ms
 
@@ -221,6 +231,7 @@ class HD2RegRegistrar:
         """
         import torch
 
+        from ..model.device import synchronize
         from ..model.hd2reg import stack_encodings
         from ..model.pyramid import build_pyramid, stack_pyramids
 
@@ -235,13 +246,16 @@ class HD2RegRegistrar:
             if source.encoding is not None and target.encoding is not None:
                 pyramid = stack_pyramids(source.pyramid, target.pyramid)
                 out = self.model.decode(pyramid, stack_encodings(source.encoding, target.encoding))
+                synchronize(self.device)
                 timings = {"network": (time.perf_counter() - t0) * 1e3}
             else:
                 pyramid = build_pyramid(self._network_points(source), self._network_points(target),
                                         mc.num_layers, mc.first_voxel, mc.conv_radius, mc.neighbor_limits,
-                                        self.workers)
+                                        self.workers, self.pyramid_device)
+                synchronize(self.device)
                 t1 = time.perf_counter()
                 out = self.model(pyramid.to(self.device))
+                synchronize(self.device)
                 timings = {"pyramid": (t1 - t0) * 1e3, "network": (time.perf_counter() - t1) * 1e3}
         ns = len(source.points)
         arrays = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in out.items()}

@@ -2,8 +2,9 @@
 
 import numpy as np
 import pytest
+import torch
 
-from hd2reg_ros.geometry.neighbors import radius_neighbors, stacked_radius_neighbors
+from hd2reg_ros.geometry.neighbors import radius_neighbors, radius_neighbors_torch, stacked_radius_neighbors
 
 
 def brute_force(queries, supports, radius, limit):
@@ -16,7 +17,7 @@ def brute_force(queries, supports, radius, limit):
     return out
 
 
-@pytest.mark.parametrize("workers", [1, -1])  # scipy with one worker; Open3D's search on every core
+@pytest.mark.parametrize("workers", [1, -1])  # small_gicp's tree on one thread and on every core
 def test_matches_brute_force(rng, workers):
     q = rng.uniform(0.0, 5.0, size=(200, 3))
     s = rng.uniform(0.0, 5.0, size=(300, 3))
@@ -86,3 +87,44 @@ def test_stacked_validation_and_empty_cloud(rng):
         stacked_radius_neighbors(q, s, [4], [5, 5], 1.0, 3)
     with pytest.raises(ValueError):
         stacked_radius_neighbors(q, s, [3], [10], 1.0, 3)
+
+
+def distance_profile(idx, queries, supports):
+    """Per row the distances of the selected supports (inf for misses): equal for two searches that differ only in
+    the order of equidistant supports."""
+    pad = np.vstack([supports, np.full((1, 3), np.inf)])
+    return np.linalg.norm(pad[idx] - queries[:, None, :], axis=2)
+
+
+@pytest.mark.parametrize("chunk_elements", [1 << 24, 1000])  # one block; many small chunks
+def test_torch_search_matches_brute_force(rng, chunk_elements):
+    q = rng.uniform(0.0, 5.0, size=(200, 3))
+    s = rng.uniform(0.0, 5.0, size=(300, 3))
+    for radius, limit in ((0.8, 10), (1.5, 40), (0.3, 1), (100.0, 400)):
+        got = radius_neighbors_torch(torch.from_numpy(q), torch.from_numpy(s), radius, limit, chunk_elements)
+        assert got.shape == (200, limit) and got.dtype == torch.int64
+        np.testing.assert_array_equal(got.numpy(), brute_force(q, s, radius, limit))
+
+
+def test_torch_search_equals_the_kd_tree_on_a_lidar_like_cloud(rng):
+    """Voxel-grid points (many equidistant neighbours): the same sets and distances as the kd-tree's search."""
+    from hd2reg_ros.geometry.subsample import grid_subsample
+
+    cloud = grid_subsample(np.c_[rng.uniform(-20, 20, (20000, 2)), rng.normal(0, 0.05, 20000)], 0.3)
+    for radius, limit in ((1.275, 31), (2.55, 1)):
+        got = radius_neighbors_torch(torch.from_numpy(cloud).float(), torch.from_numpy(cloud).float(), radius, limit)
+        expected = radius_neighbors(cloud.astype(np.float32), cloud.astype(np.float32), radius, limit)
+        np.testing.assert_array_equal(got.numpy() == len(cloud), expected == len(cloud))
+        np.testing.assert_allclose(distance_profile(got.numpy(), cloud, cloud),
+                                   distance_profile(expected, cloud, cloud), rtol=0, atol=1e-6)
+
+
+def test_torch_search_empty_inputs_and_validation():
+    empty_q = radius_neighbors_torch(torch.zeros((0, 3)), torch.ones((5, 3)), 1.0, 3)
+    assert empty_q.shape == (0, 3)
+    np.testing.assert_array_equal(radius_neighbors_torch(torch.ones((2, 3)), torch.zeros((0, 3)), 1.0, 3).numpy(),
+                                  np.zeros((2, 3), dtype=np.int64))
+    with pytest.raises(ValueError):
+        radius_neighbors_torch(torch.ones((2, 3)), torch.ones((2, 3)), 1.0, 0)
+    with pytest.raises(ValueError):
+        radius_neighbors_torch(torch.ones((2, 3)), torch.ones((2, 3)), -1.0, 2)

@@ -5,7 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from hd2reg_ros.geometry.subsample import grid_subsample
+import torch
+
+from hd2reg_ros.geometry.subsample import grid_subsample, grid_subsample_tensor
 
 
 def brute_force(points, voxel, features=None):
@@ -77,3 +79,16 @@ def test_views_with_negative_strides_and_features_are_accepted():
     np.testing.assert_allclose(sub, ref)
     np.testing.assert_allclose(feat, ref_feat)
     assert feat.shape == (len(sub), 1)
+
+
+def test_tensor_version_equals_the_numpy_one_to_the_bit(rng):
+    points = rng.normal(0.0, 10.0, size=(5000, 3))
+    for voxel in (0.3, 1.7):
+        got = grid_subsample_tensor(torch.from_numpy(points), voxel)
+        assert got.dtype == torch.float64
+        np.testing.assert_array_equal(got.numpy(), grid_subsample(points, voxel))
+    assert grid_subsample_tensor(torch.zeros((0, 3)), 0.3).shape == (0, 3)
+    with pytest.raises(ValueError):
+        grid_subsample_tensor(torch.zeros((4, 2)), 0.3)
+    with pytest.raises(ValueError):
+        grid_subsample_tensor(torch.zeros((4, 3)), 0.0)

@@ -137,7 +137,7 @@ def test_state_dict_keys_follow_reference_names():
     assert set(SimpleBlock(1, 128, KP, 0.1).state_dict()) == {"KPConv.weights", "KPConv.kernel_points"}
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.cuda
 def test_blocks_follow_the_device(pyramid):
     block = ResnetBottleneckBlock(64, 128, KP, 0.1, strided=True)
     x = torch.rand(pyramid.num_points(0), 64)

@@ -226,3 +226,46 @@ def test_calibration_histogram_cap_and_errors():
     assert DEFAULT_HIST_SIZE == 905
     with pytest.raises(ValueError):
         calibrate_neighbor_limits([], 2, 0.1, 2.5)
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
+def test_pyramid_built_in_torch_on_a_device_matches_brute_force(rng, device):
+    """``device=``: subsampling and searches in torch there (the GPU path), the same layers and neighbour sets."""
+    src = structured_cloud(rng, 0.3)
+    tgt = structured_cloud(rng, 0.3) + [0.5, -0.2, 0.0]
+    limits = [30, 30, 30, 30]
+    pyr = build_pyramid(src, tgt, 4, 0.3, 4.25, limits, device=device)
+    assert all(t.device.type == device for t in pyr.points + pyr.neighbors + pyr.pools + pyr.upsamples)
+    assert all(p.dtype == torch.float32 for p in pyr.points)
+    pyr = pyr.to("cpu")
+    host = build_pyramid(src, tgt, 4, 0.3, 4.25, limits)
+    assert pyr.lengths == host.lengths
+    for a, b in zip(pyr.points, host.points):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)  # CUDA's index_add_ sums in another order
+    layer_points, _ = pyramid_points(src, tgt, 4, 0.3)
+    check_against_brute_force(pyr, layer_points, 0.3, 4.25, limits)
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
+def test_shipped_encoder_on_the_torch_pyramid_equals_the_host_one(real_data: Path, device):
+    """The shipped model's encoder features of a real KITTI scan: the torch-built pyramid gives the host
+    pyramid's result (equidistant neighbours in another order change only float round-off)."""
+    from hd2reg_ros.config import Config
+    from hd2reg_ros.model.pyramid import build_cloud_pyramid
+    from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
+
+    from hd2reg_ros.data.cloud_io import read_points
+
+    xyz, _ = read_points(real_data / "kitti00_frames0-1" / "000000.bin")
+    reg = HD2RegRegistrar(Config().with_overrides({"hd2reg.device": device}))
+    mc = reg.model_config
+    frame = reg.prepare(xyz.astype(np.float64))
+    points = reg._network_points(frame)
+    host = build_cloud_pyramid(points, mc.num_layers, mc.first_voxel, mc.conv_radius, mc.neighbor_limits)
+    on_device = build_cloud_pyramid(points, mc.num_layers, mc.first_voxel, mc.conv_radius, mc.neighbor_limits,
+                                    device=device)
+    with torch.no_grad():
+        expected = reg.model.encode(host.to(device))
+        got = reg.model.encode(on_device)
+    for name in ("skip0", "skip1", "skip2", "coarse"):
+        torch.testing.assert_close(getattr(got, name).cpu(), getattr(expected, name).cpu(), rtol=1e-4, atol=1e-4)
