@@ -32,10 +32,10 @@ register_node:
       mutual: false
       ransac: numpy
       ransac_distance: 0.6
-      ransac_max_iterations: 50000
+      ransac_max_iterations: 200000
       ransac_confidence: 0.9999
       min_coarse_inliers: 8
-      hypotheses: 5
+      hypotheses: 10
       cell_radius: 1.5
       fine_gate: 0.45
       fine_max_pairs: 2000

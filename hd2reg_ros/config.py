@@ -197,10 +197,13 @@ class HD2RegConfig(_Section):
                                                                    "bench_registration.py --sweep) or Open3D's; "
                                                                    "both refit on their inliers")
     ransac_distance: float = Field(0.6, gt=0.0, description="coarse RANSAC inlier distance [m]")
-    ransac_max_iterations: int = Field(50_000, ge=100, description="coarse RANSAC iteration cap")
+    ransac_max_iterations: int = Field(200_000, ge=100, description="coarse RANSAC iteration cap (an easy pair "
+                                                                    "stops far earlier at ransac_confidence; 50k "
+                                                                    "cost Livox-style pairs 3-4 of 64 on the dev "
+                                                                    "worlds: docs/SENSORS.md)")
     ransac_confidence: float = Field(0.9999, gt=0.0, lt=1.0, description="coarse RANSAC stop confidence")
     min_coarse_inliers: int = Field(8, ge=3, description="fewer coarse inliers: report failure")
-    hypotheses: int = Field(5, ge=1, le=20, description="coarse hypotheses verified (numpy RANSAC): when the most "
+    hypotheses: int = Field(10, ge=1, le=20, description="coarse hypotheses verified (numpy RANSAC): when the most "
                                                         "supported one fails the checks, the next distinct ones "
                                                         "go through the local stage and the acceptance too")
     cell_radius: float = Field(1.5, gt=0.0, description="local cell radius around each coarse inlier [m]")
