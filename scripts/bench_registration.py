@@ -134,8 +134,9 @@ def _stats(values: list[float]) -> dict:
 
 def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_frames: int,
            overrides: dict | None = None) -> dict:
-    """Stage breakdown of no-init pairs (HD2Reg beside FPFH), every_frame odometry, the shell command (``overrides``
-    apply to all three; the shell command reads them from a YAML file, ``--config``)."""
+    """Stage breakdown of no-init pairs (HD2Reg beside FPFH), every_frame odometry, the shell command (``checkpoint``
+    and ``overrides`` apply to all three; the shell command reads the run's configuration from a YAML file,
+    ``--config``)."""
     import resource
     import subprocess
 
@@ -193,17 +194,13 @@ def stages(sequences: list[Path], checkpoint: str, max_pairs: int, odometry_fram
     i, j = kitti_pair_indices_first(seq)
     exe = str(Path(sys.executable).parent / "hd2reg")
     command = [exe, "register", str(seq.scan_paths[j]), str(seq.scan_paths[i])]
-    if overrides:
+    if overrides or checkpoint:  # the run's validated configuration, as the command's YAML
         import tempfile
 
         import yaml
 
-        nested: dict = {}
-        for dotted, value in overrides.items():
-            group, _, key = dotted.partition(".")
-            nested.setdefault(group, {})[key] = yaml.safe_load(value) if isinstance(value, str) else value
         with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
-            yaml.safe_dump(nested, f)
+            yaml.safe_dump(config.model_dump(), f)
         command += ["--config", f.name]
     walls, rss = [], []
     for _ in range(3):

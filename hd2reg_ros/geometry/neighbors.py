@@ -74,6 +74,18 @@ class RadiusIndex:
         return idx
 
 
+class TorchRadiusIndex:
+    """:class:`RadiusIndex` for tensors on any torch device (:func:`radius_neighbors_torch`, no tree to build):
+    the same ``query``, answered as an int64 tensor on the queries' device."""
+
+    def __init__(self, supports: torch.Tensor, radius: float):
+        _check_radius(radius)
+        self.supports, self.radius = supports, float(radius)
+
+    def query(self, queries: torch.Tensor, limit: int) -> torch.Tensor:
+        return radius_neighbors_torch(queries, self.supports, self.radius, limit)
+
+
 def radius_neighbors_torch(queries: torch.Tensor, supports: torch.Tensor, radius: float, limit: int,
                            chunk_elements: int = 1 << 24) -> torch.Tensor:
     """:meth:`RadiusIndex.query` for tensors on any device: (Nq, limit) int64 on the queries' device, the

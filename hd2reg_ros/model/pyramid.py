@@ -21,7 +21,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from hd2reg_ros.geometry.neighbors import RadiusIndex, radius_neighbors, radius_neighbors_torch
+from hd2reg_ros.geometry.neighbors import RadiusIndex, TorchRadiusIndex, radius_neighbors
 from hd2reg_ros.geometry.subsample import grid_subsample, grid_subsample_tensor
 
 # ceil(4/3 * pi * (deform_radius + 1)^3) with deform_radius = 5.0 (3DMatch and KITTI configs): the reference's
@@ -143,51 +143,31 @@ def build_cloud_pyramid(points: np.ndarray | Tensor, num_layers: int, first_voxe
     if len(neighbor_limits) < num_layers:
         raise ValueError(f"need {num_layers} neighbour limits, got {len(neighbor_limits)}")
     cloud = _as_cloud("points", points)
-    if device is not None:
-        return _build_cloud_pyramid_torch(torch.as_tensor(cloud, device=device), num_layers, first_voxel,
-                                          conv_radius, neighbor_limits)
-    layer_points = [cloud]
+    # On the host: numpy layers and kd-trees; on a device: torch layers and brute-force searches there. The same
+    # loop serves both (torch.as_tensor is zero-copy for the host's int64 index arrays).
+    on_host = device is None
+    subsample = grid_subsample if on_host else grid_subsample_tensor
+    layer_points = [cloud if on_host else torch.as_tensor(cloud, device=device)]
     for layer in range(1, num_layers):
-        layer_points.append(grid_subsample(layer_points[-1], layer_voxel(layer, first_voxel)))
+        layer_points.append(subsample(layer_points[-1], layer_voxel(layer, first_voxel)))
     # One index per layer at r_l serves its conv neighbours, its pooling (queries: layer l+1) and the upsampling
     # of layer l-1 (radius 2 r_{l-1} = r_l).
-    indexes = [RadiusIndex(layer_points[layer], layer_radius(layer, first_voxel, conv_radius), workers)
-               for layer in range(num_layers)]
-    neighbors, pools, upsamples = [], [], []
-    for layer in range(num_layers):
-        pts, limit = layer_points[layer], int(neighbor_limits[layer])
-        neighbors.append(torch.from_numpy(indexes[layer].query(pts, limit)))
-        if layer + 1 < num_layers:
-            pools.append(torch.from_numpy(indexes[layer].query(layer_points[layer + 1], limit)))
-            upsamples.append(torch.from_numpy(indexes[layer + 1].query(pts, 1)))
-        else:
-            pools.append(_empty_index())
-            upsamples.append(_empty_index())
-    return Pyramid(points=[torch.from_numpy(p.astype(np.float32)) for p in layer_points],
-                   neighbors=neighbors, pools=pools, upsamples=upsamples,
-                   lengths=[(len(p),) for p in layer_points])
-
-
-def _build_cloud_pyramid_torch(cloud: Tensor, num_layers: int, first_voxel: float, conv_radius: float,
-                               neighbor_limits: Sequence[int]) -> Pyramid:
-    """:func:`build_cloud_pyramid` in torch on ``cloud``'s device (float64 points, layer 0 given)."""
-    layer_points = [cloud]
-    for layer in range(1, num_layers):
-        layer_points.append(grid_subsample_tensor(layer_points[-1], layer_voxel(layer, first_voxel)))
     radii = [layer_radius(layer, first_voxel, conv_radius) for layer in range(num_layers)]
-    empty = _empty_index().to(cloud.device)
+    indexes = [RadiusIndex(p, r, workers) if on_host else TorchRadiusIndex(p, r) for p, r in zip(layer_points, radii)]
+    empty = _empty_index().to("cpu" if on_host else device)
     neighbors, pools, upsamples = [], [], []
     for layer in range(num_layers):
         pts, limit = layer_points[layer], int(neighbor_limits[layer])
-        neighbors.append(radius_neighbors_torch(pts, pts, radii[layer], limit))
+        neighbors.append(torch.as_tensor(indexes[layer].query(pts, limit)))
         if layer + 1 < num_layers:
-            pools.append(radius_neighbors_torch(layer_points[layer + 1], pts, radii[layer], limit))
-            upsamples.append(radius_neighbors_torch(pts, layer_points[layer + 1], radii[layer + 1], 1))
+            pools.append(torch.as_tensor(indexes[layer].query(layer_points[layer + 1], limit)))
+            upsamples.append(torch.as_tensor(indexes[layer + 1].query(pts, 1)))
         else:
             pools.append(empty)
             upsamples.append(empty)
-    return Pyramid(points=[p.to(torch.float32) for p in layer_points], neighbors=neighbors, pools=pools,
-                   upsamples=upsamples, lengths=[(len(p),) for p in layer_points])
+    return Pyramid(points=[torch.as_tensor(p, dtype=torch.float32) for p in layer_points],
+                   neighbors=neighbors, pools=pools, upsamples=upsamples,
+                   lengths=[(len(p),) for p in layer_points])
 
 
 def _stack_indices(a: Tensor, b: Tensor, a_supports: int, b_supports: int) -> Tensor:
