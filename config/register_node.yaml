@@ -36,6 +36,7 @@ register_node:
       ransac_confidence: 0.9999
       min_coarse_inliers: 8
       hypotheses: 10
+      low_level_fallback: true
       cell_radius: 1.5
       fine_gate: 0.45
       fine_max_pairs: 2000
@@ -52,7 +53,7 @@ register_node:
       hd2reg_min_overlap: 0.0
       hd2reg_min_structure_overlap: 0.35
       hd2reg_min_visible_structure_overlap: 0.0
-      hd2reg_max_free_space_violation: 0.07
+      hd2reg_max_free_space_violation: 0.03
       hd2reg_min_normal_agreement: 0.6
       hd2reg_max_overlap_rmse: 0.0
       hd2reg_min_fine_inlier_ratio: 0.0
@@ -64,7 +65,7 @@ register_node:
       fpfh_min_overlap: 0.4
       fpfh_min_structure_overlap: 0.35
       fpfh_min_visible_structure_overlap: 0.0
-      fpfh_max_free_space_violation: 0.05
+      fpfh_max_free_space_violation: 0.03
       fpfh_min_normal_agreement: 0.6
       fpfh_max_overlap_rmse: 0.0
       fpfh_min_fine_inlier_ratio: 0.0

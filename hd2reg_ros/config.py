@@ -206,6 +206,11 @@ class HD2RegConfig(_Section):
     hypotheses: int = Field(10, ge=1, le=20, description="coarse hypotheses verified (numpy RANSAC): when the most "
                                                         "supported one fails the checks, the next distinct ones "
                                                         "go through the local stage and the acceptance too")
+    low_level_fallback: bool = Field(True, description="when every F^H hypothesis fails the checks, match the same "
+                                                       "keypoints by F^L and verify that RANSAC's hypotheses the "
+                                                       "same way (only refused pairs pay; Livox-style dev pairs "
+                                                       "55 -> 60 of 64: docs/SENSORS.md). false: the paper's "
+                                                       "F^H-only global stage")
     cell_radius: float = Field(1.5, gt=0.0, description="local cell radius around each coarse inlier [m]")
     fine_gate: float = Field(0.45, gt=0.0, description="fine matches farther apart after the coarse "
                                                        "transform are dropped [m]")
@@ -258,9 +263,9 @@ class AcceptanceConfig(_Section):
                                                 "overlap over the source points the target's sensor could have "
                                                 "seen (not outside its view or behind its returns) below this: "
                                                 "reject")
-    hd2reg_max_free_space_violation: float = Field(0.07, ge=0.0, le=1.0, description="hd2reg: fraction of those "
+    hd2reg_max_free_space_violation: float = Field(0.03, ge=0.0, le=1.0, description="hd2reg: fraction of those "
                                                 "points in space the target saw through (in front of its first "
-                                                "return) above this: reject")
+                                                "return, confirmed by its nearest ray) above this: reject")
     hd2reg_min_normal_agreement: float = Field(0.6, ge=0.0, le=1.0, description="hd2reg: fraction of overlapping "
                                                "points whose normal agrees with the target's within 30 deg, below "
                                                "this: reject")
@@ -286,9 +291,9 @@ class AcceptanceConfig(_Section):
                                                 "overlap over the source points the target's sensor could have "
                                                 "seen (not outside its view or behind its returns) below this: "
                                                 "reject")
-    fpfh_max_free_space_violation: float = Field(0.05, ge=0.0, le=1.0, description="fpfh: fraction of those "
+    fpfh_max_free_space_violation: float = Field(0.03, ge=0.0, le=1.0, description="fpfh: fraction of those "
                                                 "points in space the target saw through (in front of its first "
-                                                "return) above this: reject")
+                                                "return, confirmed by its nearest ray) above this: reject")
     fpfh_min_normal_agreement: float = Field(0.6, ge=0.0, le=1.0, description="fpfh: fraction of overlapping "
                                              "points whose normal agrees with the target's within 30 deg, below "
                                              "this: reject")

@@ -25,7 +25,7 @@ past the backend's own checks (too few points, coarse support, degeneracy) is ju
 :func:`accept` compares it with the thresholds of ``config.acceptance`` (per backend where the evidence differs)
 and returns '' or the reason, e.g. ``"acceptance: structure overlap 0.08 < 0.6"``. The thresholds were chosen by
 ``scripts/calibrate_acceptance.py`` on held-out correct and wrong results; docs/ACCEPTANCE.md holds the
-false-accept / false-reject rates they give. Shipped, for both backends: free-space violation <= 0.05, structure
+false-accept / false-reject rates they give. Shipped, for both backends: free-space violation <= 0.03, structure
 overlap >= 0.35 and normal agreement >= 0.6, and for FPFH overlap >= 0.4 (the alignment's own geometry; the stage
 tests are there, off). The free-space test carries the weight since the Livox-protocol pairs joined the
 calibration: a right pose of two scans that share a third of their view has a structure overlap near a third, so
@@ -39,6 +39,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..geometry.se3 import invert, rotation_angle_deg
 
@@ -119,7 +120,12 @@ def visibility(target: np.ndarray, warped: np.ndarray, gate: float,
     ``VISIBILITY_MAX_DILATION`` each side) bounds the space it saw as empty. A source point is *visible* when its
     bin holds a return that is not nearer than the point by more than a tolerance (the gate plus the bin's width at
     that range): otherwise it lies outside the target's view, behind what the target saw, or where the target had
-    no return. A visible point in front of the first return by more than the tolerance is a *violation*. Points
+    no return. A visible point in front of the first return by more than the tolerance is a *violation* when a
+    target ray went there: the nearest target return in direction lies within its own ``gate / 2`` footprint of
+    the point's direction and beyond the point by the tolerance. The bins alone over-reach (a return spreads over
+    at least one whole bin each side, up to 2 deg at a bin's corner): with a non-repetitive pattern (Livox) the
+    nearest ray of a far wall may be 1-2 deg away, past a thin pole or trunk the source saw, and such points
+    refused right poses of Livox-protocol pairs (docs/ACCEPTANCE.md: the worst right result 0.056 -> 0.012). Points
     nearer the sensor than the range at which a voxel spans the dilation limit are never visible: there the range
     image has holes between the voxels, where a farther return would stand in for the near surface.
 
@@ -140,12 +146,21 @@ def visibility(target: np.ndarray, warped: np.ndarray, gate: float,
         a = (az[pick][:, None] + np.tile(d, len(d))[None]) % n_az
         ok = (e >= 0) & (e < n_el)
         np.minimum.at(first, (a * n_el + e)[ok], np.broadcast_to(r[pick][:, None], e.shape)[ok])
-    paz, pel, pr, _ = _bins(np.asarray(warped, dtype=np.float64), bin_rad)
+    warped = np.asarray(warped, dtype=np.float64)
+    paz, pel, pr, _ = _bins(warped, bin_rad)
     seen = first[paz * n_el + np.clip(pel, 0, n_el - 1)]
     tolerance = gate + pr * bin_rad
     too_near = pr < 0.5 * gate / (VISIBILITY_MAX_DILATION * bin_rad)
     visible = np.isfinite(seen) & (pr <= seen + tolerance) & ~too_near
-    return visible, visible & (pr < seen - tolerance)
+    through = visible & (pr < seen - tolerance)
+    if through.any():  # confirmed by the nearest target ray (unit vectors: chord = 2 sin(angle / 2))
+        target = np.asarray(target, dtype=np.float64)
+        rays = target / np.maximum(r, 1e-9)[:, None]
+        idx = np.flatnonzero(through)
+        chord, j = cKDTree(rays).query(warped[idx] / np.maximum(pr[idx], 1e-9)[:, None])
+        angle = 2.0 * np.arcsin(np.clip(0.5 * chord, 0.0, 1.0))
+        through[idx] = (angle <= 0.5 * gate / np.maximum(r[j], 1e-9)) & (r[j] > pr[idx] + tolerance[idx])
+    return visible, through
 
 
 def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np.ndarray,

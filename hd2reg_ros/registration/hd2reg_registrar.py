@@ -11,7 +11,9 @@ from the guess and the better-supported of the two (overlap fraction, then RMSE)
 When the most supported coarse hypothesis fails the checks (degeneracy, acceptance), up to ``hd2reg.hypotheses -
 1`` next distinct RANSAC hypotheses go through the same local stage, refinement and checks, and the accepted one
 with the largest structure overlap is returned (``counts['hypothesis']``: its rank); the timings of a result are
-its own hypothesis's.
+its own hypothesis's. When every F^H hypothesis fails, ``hd2reg.low_level_fallback`` matches the same keypoints
+by F^L and verifies that coarse stage's hypotheses the same way (``counts['coarse_on_f_low']``: the result came
+from it; ``timings_ms['high_level_attempt']``: what the F^H stage cost). Only refused pairs pay for it.
 
 A cloud denser than ``hd2reg.network_points`` at the model's voxel goes through the network at a coarser voxel
 (the model's x 4/3 or 5/3): its coordinates divided by that scale, which for KPConv's metric kernels and the
@@ -278,21 +280,23 @@ class HD2RegRegistrar:
         limit_blas_threads()
         t0 = time.perf_counter()
         scale = self._same_voxel(source, target)
-        result = self._register_at_scale(source, target, initial_guess)
+        result = self._register_at_scale(source, target, initial_guess, low_level_fallback=scale == 1.0)
         if result.success or scale == 1.0:
             result.counts["voxel_scale"] = scale
             return result
         coarse_ms = (time.perf_counter() - t0) * 1e3
         self._use_scale(source, 1.0)
         self._use_scale(target, 1.0)
-        retry = self._register_at_scale(source, target, initial_guess)
+        retry = self._register_at_scale(source, target, initial_guess, low_level_fallback=True)
         retry.counts.update(voxel_scale=1.0, coarse_voxel_scale=scale)
         retry.timings_ms["coarse_attempt"] = coarse_ms
         return retry
 
-    def _register_at_scale(self, source: HD2RegFrame, target: HD2RegFrame,
-                           initial_guess: np.ndarray | None) -> RegistrationResult:
-        """One attempt with the frames at their current network voxel."""
+    def _register_at_scale(self, source: HD2RegFrame, target: HD2RegFrame, initial_guess: np.ndarray | None,
+                           low_level_fallback: bool) -> RegistrationResult:
+        """One attempt with the frames at their current network voxel; ``low_level_fallback``: whether F^L may
+        follow F^H there (only at the model's voxel: a coarser voxel's refusal goes to F^H at the model's voxel
+        first, which on Mid-360-like dev pairs got right what F^L at the coarser voxel got wrong)."""
         # Each frame's own preparation (voxelise, pyramid, encoder) is reported in full, also when odometry did
         # it one call earlier for the previous pair.
         timings = {"prepare": source.prepare_ms + target.prepare_ms}
@@ -315,6 +319,7 @@ class HD2RegRegistrar:
             _ = frame.surface.normals
         timings["normals"] = (time.perf_counter() - t0) * 1e3
         result = self.register_features(source.points, target.points, fs, ft, initial_guess=initial_guess,
+                                        low_level_fallback=low_level_fallback,
                                         source_surface=source.surface, target_surface=target.surface)
         result.timings_ms = {**timings, **result.timings_ms}
         return result
@@ -327,7 +332,8 @@ class HD2RegRegistrar:
 
     def register_features(self, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict,
                           initial_guess: np.ndarray | None = None, source_surface: Surface | None = None,
-                          target_surface: Surface | None = None) -> RegistrationResult:
+                          target_surface: Surface | None = None, low_level_fallback: bool = True
+                          ) -> RegistrationResult:
         """Global-to-local matching given per-point outputs.
 
         src (N, 3), tgt (M, 3) float64; fs/ft: dicts with f_low (·, C), f_high (·, C) unit descriptors and
@@ -337,7 +343,8 @@ class HD2RegRegistrar:
         (a prepared frame keeps its own, on its cloud at the model's voxel, which may be finer than src / tgt:
         the geometry after the match is judged on it, as the acceptance was calibrated). The result carries its
         acceptance evidence (``registration/acceptance.py``) and fails with an ``"acceptance: ..."`` reason when
-        a test fails.
+        a test fails. ``low_level_fallback``: False keeps this call to F^H whatever ``hd2reg.low_level_fallback``
+        says (a coarser network voxel's attempt).
         """
         limit_blas_threads()
         c = self.config.hd2reg
@@ -350,24 +357,52 @@ class HD2RegRegistrar:
             (fs["s_high"], ft["s_high"])
         ks = sample_by_score(fs["overlap"] * sal_s, c.keypoints, rng)
         kt = sample_by_score(ft["overlap"] * sal_t, c.keypoints, rng)
-        pairs = descriptor_matches(fs["f_high"][ks], ft["f_high"][kt], mutual=c.mutual)
         timings["matching"] = (time.perf_counter() - t0) * 1e3
+        counts.update(keypoints_source=len(ks), keypoints_target=len(kt))
+        surfaces = {"source_surface": source_surface, "target_surface": target_surface}
+        fallback = c.low_level_fallback and low_level_fallback
+        t_high = time.perf_counter()
+        first = self._coarse_to_fine("f_high", src, tgt, fs, ft, ks, kt, counts, timings, initial_guess, surfaces)
+        if first.success or not fallback:
+            return first
+        # Every F^H hypothesis failed its checks: the same keypoints matched by F^L, through the same stages. On
+        # narrow-field-of-view pairs turned away F^L often holds the right hypothesis F^H lacks (docs/SENSORS.md).
+        high_ms = (time.perf_counter() - t_high) * 1e3  # every F^H hypothesis verified
+        low = self._coarse_to_fine("f_low", src, tgt, fs, ft, ks, kt, counts, timings, initial_guess, surfaces)
+        if not low.success:
+            first.counts["f_low_tried"] = 1
+            return first
+        low.counts["coarse_on_f_low"] = 1
+        low.timings_ms["high_level_attempt"] = high_ms
+        return low
+
+    def _coarse_to_fine(self, level: str, src: np.ndarray, tgt: np.ndarray, fs: dict, ft: dict, ks: np.ndarray,
+                        kt: np.ndarray, counts: dict, timings: dict, initial_guess: np.ndarray | None,
+                        surfaces: dict) -> RegistrationResult:
+        """The keypoints matched by one descriptor level (``'f_high'``, the paper's F^H, or ``'f_low'``), coarse
+        RANSAC, then its hypotheses verified in turn: the accepted one with the largest structure overlap, else
+        the first hypothesis's failure. ``surfaces``: the two clouds' :class:`Surface`, built on first need and
+        kept there for the next level."""
+        c = self.config.hd2reg
+        counts, timings = dict(counts), dict(timings)
+        t0 = time.perf_counter()
+        pairs = descriptor_matches(fs[level][ks], ft[level][kt], mutual=c.mutual)
+        timings["matching"] = timings["matching"] + (time.perf_counter() - t0) * 1e3
         extra = {"hypotheses": c.hypotheses} if c.ransac == "numpy" else {}
         coarse = global_ransac(c.ransac, src[ks], tgt[kt], pairs, c.ransac_distance, ransac_n=3,
                                max_iterations=c.ransac_max_iterations, confidence=c.ransac_confidence,
                                seed=self.config.registration.seed, **extra)
-        timings["global"] = (time.perf_counter() - t0) * 1e3  # matching + RANSAC
-        counts.update(keypoints_source=len(ks), keypoints_target=len(kt), coarse_matches=len(pairs),
-                      coarse_inliers=len(coarse.inliers))
+        timings["global"] = timings["matching"] + (time.perf_counter() - t0) * 1e3  # matching + RANSAC
+        counts.update(coarse_matches=len(pairs), coarse_inliers=len(coarse.inliers))
         if len(coarse.inliers) < c.min_coarse_inliers:
             evidence = self._coarse_evidence(coarse, ks, kt, fs, ft, len(src), len(pairs))
             return RegistrationResult.failure(
                 f"coarse stage has too little support ({len(coarse.inliers)} inliers < {c.min_coarse_inliers})",
                 fitness=coarse.fitness, counts=counts, timings_ms=timings, evidence=evidence.as_dict())
-        source_surface = source_surface or self.surface(src)
-        target_surface = target_surface or self.surface(tgt)
+        surfaces["source_surface"] = surfaces["source_surface"] or self.surface(src)
+        surfaces["target_surface"] = surfaces["target_surface"] or self.surface(tgt)
         verify = (lambda match: self._verify(match, src, tgt, fs, ft, ks, kt, len(pairs), dict(counts),
-                                             dict(timings), initial_guess, source_surface, target_surface))
+                                             dict(timings), initial_guess, **surfaces))
         first = verify(coarse)
         if first.success or not coarse.alternatives:
             return first

@@ -222,3 +222,21 @@ def test_a_right_pose_of_a_partly_shared_view_has_a_high_visible_structure_overl
     wrong = alignment_evidence(tree, source - [3.0, 0.0, 0.0], 0.6, np.tile([1.0, 0.0, 0.0], (len(target), 1)),
                                normals, np.eye(3))
     assert wrong.visible_structure_overlap < 0.1 and wrong.free_space_violation > 0.5
+
+
+def test_a_point_between_the_targets_rays_is_not_seen_through():
+    """Target rays 2 deg apart hit a wall at 30 m (each return spread over the 1-deg bins around its own); a source
+    point at 20 m 1 deg from the nearest ray, outside that ray's 0.3 m footprint (a thin pole the pattern missed),
+    is visible but not a violation; the same point on a ray is one."""
+    az = np.radians(np.arange(-20.0, 20.0, 2.0) + 0.5)  # bin centres, 2 deg apart
+    el = np.radians(np.arange(-5.0, 5.0, 2.0) + 0.5)
+    A, E = np.meshgrid(az, el)
+    rays = np.column_stack([np.cos(E.ravel()) * np.cos(A.ravel()), np.cos(E.ravel()) * np.sin(A.ravel()),
+                            np.sin(E.ravel())])
+    target = 30.0 * rays
+    between = 20.0 * np.array([np.cos(az[10] + np.radians(1.0)) * np.cos(el[2]),
+                               np.sin(az[10] + np.radians(1.0)) * np.cos(el[2]), np.sin(el[2])])
+    on_ray = 20.0 * rays[2 * len(az) + 10]
+    visible, through = visibility(target, np.vstack([between, on_ray]), gate=0.6)
+    assert visible.all()
+    assert not through[0] and through[1]

@@ -270,3 +270,31 @@ def test_when_the_most_supported_hypothesis_fails_a_distinct_next_one_is_verifie
     assert many.success, many.reason
     assert rre_deg(many.T_target_source, T_gt) < 0.1 and rte_m(many.T_target_source, T_gt) < 0.05
     assert many.counts["hypothesis"] >= 1 and many.counts["hypotheses_tried"] >= 2
+
+
+def test_when_every_f_high_hypothesis_fails_the_f_low_matches_are_tried(pair):
+    """F^H of every source point is a decoy (matches agree with a wrong turn only), F^L encodes the truth: the
+    F^H stage is refused by the acceptance, the fallback on F^L of the same keypoints registers; switched off,
+    the pair is reported as the F^H stage's failure, never a wrong pose."""
+    src, tgt, T_gt = pair
+    rng = np.random.default_rng(5)
+    yaw = np.radians(100.0)
+    turn = np.array([[np.cos(yaw), -np.sin(yaw), 0, 4.0], [np.sin(yaw), np.cos(yaw), 0, -3.0], [0, 0, 1, 0],
+                     [0, 0, 0, 1.0]])
+    fs, ft = oracle_outputs(src, tgt, T_gt, rng, outlier_fraction=0.5)
+    d, j = cKDTree(tgt).query(transform_points(T_gt @ turn, src))
+    decoy = d < 0.4
+    fs["f_high"][decoy] = ft["f_high"][j[decoy]]
+    fs["f_high"][~decoy] = -ft["f_high"][j[~decoy]]  # no F^H match of the right pose
+    off = matcher(keypoints=5000, low_level_fallback=False).register_features(src, tgt, fs, ft)
+    assert not off.success and "acceptance" in off.reason, off.reason
+    assert "coarse_on_f_low" not in off.counts and "f_low_tried" not in off.counts
+    on = matcher(keypoints=5000).register_features(src, tgt, fs, ft)
+    assert on.success, on.reason
+    assert rre_deg(on.T_target_source, T_gt) < 0.1 and rte_m(on.T_target_source, T_gt) < 0.05
+    assert on.counts["coarse_on_f_low"] == 1 and on.timings_ms["high_level_attempt"] > 0.0
+    # Both levels decoyed: the F^H stage's failure is what is reported, with the fallback counted.
+    fs["f_low"] = fs["f_high"].copy()
+    ft["f_low"] = ft["f_high"].copy()
+    both = matcher(keypoints=5000).register_features(src, tgt, fs, ft)
+    assert not both.success and both.counts["f_low_tried"] == 1, both.reason
