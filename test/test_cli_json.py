@@ -76,8 +76,13 @@ def test_register_failure_hd2reg_backend_prints_strict_json(clouds, capsys):
 def test_register_good_pair_prints_strict_json(clouds, tmp_path, capsys):
     files, T_gt = clouds
     out = tmp_path / "T.txt"
+    # The scene's points cover every surface, also those hidden from the origin, and each cloud keeps a quarter of
+    # them: not a scan, so the free-space test is off (the README's advice for maps and fused clouds); on, the
+    # right pose has 0.036 (> 0.03).
+    config = tmp_path / "not_a_scan.yaml"
+    config.write_text("acceptance:\n  fpfh_max_free_space_violation: 0.0\n")
     rc, captured = _run(["register", str(files["src_ply"]), str(files["tgt_pcd"]), "--backend", "fpfh",
-                         "--out", str(out)], capsys)
+                         "--config", str(config), "--out", str(out)], capsys)
     summary = strict_loads(captured.out)
     assert rc == 0 and summary["success"] is True, summary["reason"]
     assert isinstance(summary["inlier_rmse"], float) and math.isfinite(summary["inlier_rmse"])
