@@ -206,11 +206,12 @@ class HD2RegConfig(_Section):
     hypotheses: int = Field(10, ge=1, le=20, description="coarse hypotheses verified (numpy RANSAC): when the most "
                                                         "supported one fails the checks, the next distinct ones "
                                                         "go through the local stage and the acceptance too")
-    low_level_fallback: bool = Field(True, description="when every F^H hypothesis fails the checks, match the same "
-                                                       "keypoints by F^L and verify that RANSAC's hypotheses the "
-                                                       "same way (only refused pairs pay; Livox-style dev pairs "
-                                                       "55 -> 60 of 64: docs/SENSORS.md). false: the paper's "
-                                                       "F^H-only global stage")
+    low_level_fallback: bool = Field(True, description="when every F^H hypothesis of a pair without an initial "
+                                                       "guess fails the checks, match the same keypoints by F^L "
+                                                       "and verify that RANSAC's hypotheses the same way (only "
+                                                       "refused pairs pay; with a guess, e.g. odometry's prior, "
+                                                       "the refusal stands). false: the paper's F^H-only global "
+                                                       "stage")
     cell_radius: float = Field(1.5, gt=0.0, description="local cell radius around each coarse inlier [m]")
     fine_gate: float = Field(0.45, gt=0.0, description="fine matches farther apart after the coarse "
                                                        "transform are dropped [m]")

@@ -11,9 +11,10 @@ from the guess and the better-supported of the two (overlap fraction, then RMSE)
 When the most supported coarse hypothesis fails the checks (degeneracy, acceptance), up to ``hd2reg.hypotheses -
 1`` next distinct RANSAC hypotheses go through the same local stage, refinement and checks, and the accepted one
 with the largest structure overlap is returned (``counts['hypothesis']``: its rank); the timings of a result are
-its own hypothesis's. When every F^H hypothesis fails, ``hd2reg.low_level_fallback`` matches the same keypoints
-by F^L and verifies that coarse stage's hypotheses the same way (``counts['coarse_on_f_low']``: the result came
-from it; ``timings_ms['high_level_attempt']``: what the F^H stage cost). Only refused pairs pay for it.
+its own hypothesis's. When every F^H hypothesis of a pair without an initial guess fails, ``hd2reg.
+low_level_fallback`` matches the same keypoints by F^L and verifies that coarse stage's hypotheses the same way
+(``counts['coarse_on_f_low']``: the result came from it; ``timings_ms['high_level_attempt']``: what the F^H stage
+cost). Only refused pairs pay for it; with a guess (odometry) the refusal stands and the prior bridges it.
 
 A cloud denser than ``hd2reg.network_points`` at the model's voxel goes through the network at a coarser voxel
 (the model's x 4/3 or 5/3): its coordinates divided by that scale, which for KPConv's metric kernels and the
@@ -360,7 +361,9 @@ class HD2RegRegistrar:
         timings["matching"] = (time.perf_counter() - t0) * 1e3
         counts.update(keypoints_source=len(ks), keypoints_target=len(kt))
         surfaces = {"source_surface": source_surface, "target_surface": target_surface}
-        fallback = c.low_level_fallback and low_level_fallback
+        # With a prior (odometry) a refusal is bridged by the motion model and counted, so the riskier second
+        # chance is not taken: each verified hypothesis is one more chance for the acceptance to miss.
+        fallback = c.low_level_fallback and low_level_fallback and initial_guess is None
         t_high = time.perf_counter()
         first = self._coarse_to_fine("f_high", src, tgt, fs, ft, ks, kt, counts, timings, initial_guess, surfaces)
         if first.success or not fallback:

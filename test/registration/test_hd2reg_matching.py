@@ -293,6 +293,9 @@ def test_when_every_f_high_hypothesis_fails_the_f_low_matches_are_tried(pair):
     assert on.success, on.reason
     assert rre_deg(on.T_target_source, T_gt) < 0.1 and rte_m(on.T_target_source, T_gt) < 0.05
     assert on.counts["coarse_on_f_low"] == 1 and on.timings_ms["high_level_attempt"] > 0.0
+    # With a guess (odometry's prior) the F^H refusal stands: the prior bridges it, no second chance is taken.
+    guided = matcher(keypoints=5000).register_features(src, tgt, fs, ft, initial_guess=np.eye(4))
+    assert not guided.success and "f_low_tried" not in guided.counts and "coarse_on_f_low" not in guided.counts
     # Both levels decoyed: the F^H stage's failure is what is reported, with the fallback counted.
     fs["f_low"] = fs["f_high"].copy()
     ft["f_low"] = ft["f_high"].copy()
