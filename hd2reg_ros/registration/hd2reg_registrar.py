@@ -388,14 +388,15 @@ class HD2RegRegistrar:
         kept there for the next level."""
         c = self.config.hd2reg
         counts, timings = dict(counts), dict(timings)
+        sampling_ms = timings["matching"]  # the keypoints' draw, shared by both levels
         t0 = time.perf_counter()
         pairs = descriptor_matches(fs[level][ks], ft[level][kt], mutual=c.mutual)
-        timings["matching"] = timings["matching"] + (time.perf_counter() - t0) * 1e3
+        timings["matching"] = sampling_ms + (time.perf_counter() - t0) * 1e3
         extra = {"hypotheses": c.hypotheses} if c.ransac == "numpy" else {}
         coarse = global_ransac(c.ransac, src[ks], tgt[kt], pairs, c.ransac_distance, ransac_n=3,
                                max_iterations=c.ransac_max_iterations, confidence=c.ransac_confidence,
                                seed=self.config.registration.seed, **extra)
-        timings["global"] = timings["matching"] + (time.perf_counter() - t0) * 1e3  # matching + RANSAC
+        timings["global"] = sampling_ms + (time.perf_counter() - t0) * 1e3  # matching + RANSAC
         counts.update(coarse_matches=len(pairs), coarse_inliers=len(coarse.inliers))
         if len(coarse.inliers) < c.min_coarse_inliers:
             evidence = self._coarse_evidence(coarse, ks, kt, fs, ft, len(src), len(pairs))
