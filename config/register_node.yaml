@@ -71,6 +71,7 @@ register_node:
       fpfh_min_fine_inlier_ratio: 0.0
       fpfh_max_coarse_final_deg: 0.0
       fpfh_max_coarse_final_m: 0.0
+      with_prior_max_free_space_violation: 0.03
     odometry:
       strategy: tracked
       step: 1

@@ -2,10 +2,12 @@
 # Ouster-style uniform beams and the Livox-style non-repetitive patterns, the campus style beside the streets,
 # and a third of the pairs with the source turned (up to 60 deg) and tilted (up to 10 deg) as a hand-held or
 # Livox capture is (data.turned_fraction; eval/sensor_pairs.py holds the protocol the benchmark uses).
-# Not trained yet: CPU training here takes hours; on a GPU, CONFIG=config/train_lidar_v2.yaml scripts/gpu_train.sh.
+# Trained in session 16 (2,000 steps, 49 min on the 2 CPU cores here; on a GPU,
+# CONFIG=config/train_lidar_v2.yaml scripts/gpu_train.sh); its step 1500 ships as the packaged model lidar_v2
+# (hd2reg_ros/weights/hd2reg_lidar_v2.pt, card beside it; docs/MODELS.md: the choice and the measured figures).
 #   hd2reg train --config config/train_lidar_v2.yaml --out runs/lidar_v2 [--resume] --device auto
-# Judge it with scripts/bench_sensors.py --checkpoint runs/lidar_v2/best.pt and hd2reg benchmark --checkpoint
-# (seeds 980-983 and 990-995: no training or validation seed below).
+# Judged with scripts/bench_sensors.py --checkpoint '' lidar_v2 and hd2reg benchmark --hd2reg-only --checkpoint
+# (seeds 980-983 and 990-995: no training or validation seed below; checkpoint choice on 970-973).
 model:
   name: lidar
   first_voxel: 0.3
@@ -42,7 +44,7 @@ optim:
   weight_decay: 1.0e-6
   lr_decay: 0.9
   epoch_steps: 250
-  max_steps: 4000
+  max_steps: 2000
   checkpoint_every: 50
   # one torch thread beside the DataLoader worker: on 2 shared cores torch's default 2 threads ran 5x slower
   # (docs/TRAINING.md); a GPU run is not bound by it

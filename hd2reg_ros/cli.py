@@ -155,7 +155,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     command = "hd2reg benchmark " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "hd2reg benchmark"
     path = run_benchmark(args.out, args.work, checkpoint=args.checkpoint, frames=args.frames,
                          max_pairs=args.max_pairs, progress=not args.quiet, command=command.strip(),
-                         pair_frames=args.pair_frames, real_data=args.real_data)
+                         pair_frames=args.pair_frames, real_data=args.real_data, hd2reg_only=args.hd2reg_only)
     print(path.read_text())
     return 0
 
@@ -322,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--pair-frames", type=int, default=200, help="frames per pair-only held-out sequence")
     bm.add_argument("--real-data", default=None,
                     help="folder of real scans (velodyne_pair/, kitti00_frames0-1/) to add; default: none")
+    bm.add_argument("--hd2reg-only", action="store_true",
+                    help="HD2Reg rows only, to judge a --checkpoint (the peers' rows do not depend on the model)")
     bm.add_argument("--quiet", action="store_true")
     bm.set_defaults(func=cmd_benchmark)
 

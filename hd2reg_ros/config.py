@@ -187,7 +187,8 @@ class ModelConfig(_Section):
 class HD2RegConfig(_Section):
     """HD2Reg global-to-local matching (network -> RANSAC on F^H keypoints -> F^L in local cells -> SVD)."""
 
-    checkpoint: str = Field("", description="model checkpoint; empty = the model shipped in the package")
+    checkpoint: str = Field("", description="model checkpoint file, or a packaged model by name (lidar, lidar_v2: "
+                            "docs/MODELS.md); empty = the default packaged model")
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="where the network runs")
     keypoints: int = Field(2000, ge=10, description="high-level keypoints sampled per cloud, p ~ O * S^H")
     respread_saliency: bool = Field(False, description="re-spread S^H per cloud as the released code does")
@@ -306,6 +307,11 @@ class AcceptanceConfig(_Section):
                                              "than this: reject [deg]")
     fpfh_max_coarse_final_m: float = Field(0.0, ge=0.0, description="fpfh: ICP moved the RANSAC translation more "
                                            "than this: reject [m]")
+    with_prior_max_free_space_violation: float = Field(0.03, ge=0.0, le=1.0, description="both backends, calls "
+                                                       "with an initial guess (odometry's): the free-space "
+                                                       "threshold in place of the backend's. 0.07 lowered the "
+                                                       "drift of distorted hand-held walks but published more bad "
+                                                       "steps (README), so the default stays the pairs' 0.03")
 
 
 class NodeConfig(_Section):

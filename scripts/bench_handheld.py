@@ -171,7 +171,7 @@ def main() -> None:
     args = p.parse_args()
     out = measure_or_load(args, run)
     page = with_before(out, read_json(args.before), args.before_label)
-    write_page(args, "scripts/bench_handheld.py", lambda command: markdown(page, command))
+    write_page(args, "scripts/bench_handheld.py", lambda command: markdown(page, command), out)
 
 
 if __name__ == "__main__":

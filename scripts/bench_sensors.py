@@ -62,15 +62,17 @@ def run(args) -> dict:
 
     from hd2reg_ros.config import Config
     from hd2reg_ros.geometry.se3 import rre_deg, rte_m
+    from hd2reg_ros.model.packaged import DEFAULT_MODEL
     from hd2reg_ros.registration.fpfh import FpfhRegistrar
     from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
 
     config = Config().with_overrides(dict(kv.split("=", 1) for kv in args.set))
     checkpoints = args.checkpoint or [""]
     methods = {}
+    pipeline = "HD2Reg + GICP" if config.hd2reg.refine == "gicp" else "HD2Reg (paper: SVD)"
     for ckpt in checkpoints:  # one HD2Reg row per model; a label when several are compared
-        label = "" if len(checkpoints) == 1 else f" [{ckpt or 'shipped'}]"
-        methods[f"HD2Reg + GICP{label}"] = HD2RegRegistrar(config.with_overrides({"hd2reg.checkpoint": ckpt}))
+        label = "" if len(checkpoints) == 1 else f" [{ckpt or 'default: ' + DEFAULT_MODEL}]"
+        methods[f"{pipeline}{label}"] = HD2RegRegistrar(config.with_overrides({"hd2reg.checkpoint": ckpt}))
     if not args.skip_fpfh:
         methods["FPFH + RANSAC + ICP"] = FpfhRegistrar(config)
     out: dict = {"seeds": args.seeds, "set": args.set, "sensors": {}}
@@ -156,7 +158,7 @@ def main() -> None:
     args = p.parse_args()
     out = measure_or_load(args, run)
     write_page(args, "scripts/bench_sensors.py",
-               lambda command: markdown(out, command, read_json(args.before), args.before_label))
+               lambda command: markdown(out, command, read_json(args.before), args.before_label), out)
 
 
 if __name__ == "__main__":

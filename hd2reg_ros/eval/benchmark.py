@@ -159,7 +159,7 @@ class Benchmark:
     """Runs every method on the held-out data into :class:`BenchmarkTables`."""
 
     def __init__(self, work: Path, checkpoint: str | None, frames: int, max_pairs: int, progress: bool,
-                 pair_frames: int = 200, real_data: str | Path | None = None):
+                 pair_frames: int = 200, real_data: str | Path | None = None, hd2reg_only: bool = False):
         self.work, self.frames, self.max_pairs, self.progress = Path(work), frames, max_pairs, progress
         self.real_data = Path(real_data) if real_data else None
         self.tables = BenchmarkTables(pair_frames=pair_frames)
@@ -179,6 +179,11 @@ class Benchmark:
         # (registrar, strategy) pairs; peers have no strategy. Tracking with HD2Reg + GICP is the default.
         self.odometry_methods = [(OURS_REFINED, "tracked"), (OURS_REFINED, "every_frame"), (OURS, "every_frame"),
                                  (FPFH, "every_frame"), ("KISS-ICP", ""), ("small_gicp", "")]
+        # Judging a model: the peers' rows do not depend on it, so they can be left out (their time is most of
+        # the run's).
+        self.hd2reg_only = hd2reg_only
+        if hd2reg_only:
+            self.odometry_methods = [(n, s) for n, s in self.odometry_methods if n in (OURS, OURS_REFINED)]
         self._pair_results: dict[str, list] = {}  # method -> PairRows over every sequence, for the total row
 
     @property
@@ -234,12 +239,18 @@ class Benchmark:
                     "p95_ms": float(np.percentile(ms, 95)), "bad_steps": len(bad), "registrar_calls": calls,
                     "status": ", ".join(f"{k} {v}" for k, v in sorted(status.items()))})
 
+    def pair_functions(self) -> dict:
+        """Method name -> ``(source, target) -> (T, ok, reason)`` for the pair and real-scan tables."""
+        functions = {name: registrar_function(r) for name, r in self.registrars.items()
+                     if not self.hd2reg_only or name in (OURS, OURS_REFINED)}
+        if not self.hd2reg_only:
+            functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
+        return functions
+
     def pairs(self, label: str, seq_dir: Path) -> None:
         seq = KittiSequence(seq_dir)
         clouds, pairs = kitti_protocol_pairs(seq, self.max_pairs)
-        functions = {name: registrar_function(r) for name, r in self.registrars.items()}
-        functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
-        for name, fn in functions.items():
+        for name, fn in self.pair_functions().items():
             rows, m = run_pair_protocol(fn, clouds, seq.poses_lidar, pairs, progress=self.progress)
             self.tables.pair_rows.append({"sequence": label, "method": name, **m})
             self._pair_results.setdefault(name, []).extend(rows)
@@ -267,8 +278,7 @@ class Benchmark:
             seq = KittiSequence(k0)
             cases.append(("KITTI 00 frames 1->0 (poses, ~0.2 m loose)", seq.scan(1)[0], seq.scan(0)[0],
                           invert(seq.poses_lidar[0]) @ seq.poses_lidar[1]))
-        functions = {name: registrar_function(r) for name, r in self.registrars.items()}
-        functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
+        functions = self.pair_functions()
         for label, src, tgt, T_ref in cases:
             src, tgt = (clean_cloud(x, Config().preprocess).xyz for x in (src, tgt))
             for name, fn in functions.items():
@@ -303,8 +313,8 @@ def render(results_json: str | Path, out_md: str | Path, command: str) -> Path:
 def run_benchmark(out_md: str | Path, work: str | Path, checkpoint: str | None = None, frames: int = 100,
                   max_pairs: int = 0, feeds: tuple[str, ...] = ODOMETRY_FEEDS, progress: bool = True,
                   command: str = "hd2reg benchmark", pair_frames: int = 200,
-                  real_data: str | Path | None = None) -> Path:
-    bench = Benchmark(Path(work), checkpoint, frames, max_pairs, progress, pair_frames, real_data)
+                  real_data: str | Path | None = None, hd2reg_only: bool = False) -> Path:
+    bench = Benchmark(Path(work), checkpoint, frames, max_pairs, progress, pair_frames, real_data, hd2reg_only)
     for label, seq, seed in bench.sequences():
         bench.odometry(label, seq, seed, feeds)
         bench.pairs(label, seq)

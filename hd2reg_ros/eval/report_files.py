@@ -23,16 +23,26 @@ def measure_or_load(args: argparse.Namespace, run: Callable[[argparse.Namespace]
     if args.from_json:
         return json.loads(Path(args.from_json).read_text())
     out = run(args)
+    out["measured_by"] = _invocation()  # a page rendered later from the JSON names the measuring command
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1))
     return out
 
 
-def write_page(args: argparse.Namespace, script: str, render: Callable[[str], str]) -> None:
-    """``--md``: ``render(command)``, the command being this script's invocation (shell-quoted)."""
+def _invocation() -> str:
+    return shlex.join(["python", sys.argv[0], *sys.argv[1:]])
+
+
+def write_page(args: argparse.Namespace, script: str, render: Callable[[str], str],
+               measured: dict | None = None) -> None:
+    """``--md``: ``render(command)``, the command being this script's invocation (shell-quoted); for a page
+    rendered ``--from-json``, the command that measured ``measured`` (its ``measured_by``) and then this one."""
     if args.md:
-        Path(args.md).write_text(render(shlex.join(["python", script, *sys.argv[1:]])))
+        command = shlex.join(["python", script, *sys.argv[1:]])
+        if args.from_json and measured and measured.get("measured_by"):
+            command = f"{measured['measured_by']}`, page rendered by `{command}"
+        Path(args.md).write_text(render(command))
 
 
 def read_json(path: str) -> Any:

@@ -30,7 +30,11 @@ overlap >= 0.35 and normal agreement >= 0.6, and for FPFH overlap >= 0.4 (the al
 tests are there, off). The free-space test carries the weight since the Livox-protocol pairs joined the
 calibration: a right pose of two scans that share a third of their view has a structure overlap near a third, so
 the old structure overlap >= 0.6 rejected it, while a wrong pose puts structure where the target saw through. A
-threshold of 0 switches its test off; evidence that a backend does not produce (NaN) is not tested.
+threshold of 0 switches its test off; evidence that a backend does not produce (NaN) is not tested. Calls with an
+initial guess (odometry's registrations) have their own free-space threshold
+(``with_prior_max_free_space_violation``): a deskewed sweep keeps residual distortion that puts points of a right
+pose in front of the target's returns. Its default is the pairs' 0.03: a looser one lowered the drift of distorted
+hand-held walks and published more bad steps.
 """
 
 from __future__ import annotations
@@ -237,11 +241,14 @@ def thresholds(config, backend: str) -> dict[str, float]:
     return out
 
 
-def accept(evidence: Evidence, config, backend: str | None = None) -> str:
+def accept(evidence: Evidence, config, backend: str | None = None, with_prior: bool = False) -> str:
     """'' when the evidence passes every enabled test of ``config.acceptance``, else the first failed test, e.g.
-    ``"acceptance: overlap 0.08 < 0.25"``. ``backend`` defaults to ``evidence.backend``."""
+    ``"acceptance: overlap 0.08 < 0.25"``. ``backend`` defaults to ``evidence.backend``. ``with_prior``: the call
+    had an initial guess (odometry), whose free-space test uses ``with_prior_max_free_space_violation``."""
     section = config.acceptance
     limits = thresholds(config, backend or evidence.backend)
+    if with_prior:
+        limits["free_space_violation"] = float(section.with_prior_max_free_space_violation)
     if not section.enabled:
         return ""
     for field, kind, label in TESTS:

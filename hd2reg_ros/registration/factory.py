@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import zipfile
-from pathlib import Path
 
 from ..config import Config
 
@@ -26,7 +25,9 @@ def registrar_config_problem(config: Config, changed: set[str] | frozenset[str] 
     """What the schema cannot check about the keys in ``changed``, cheaply (no model loading): the checkpoint is
     an existing torch archive and the device exists. '' when fine; else a one-line reason."""
     if "hd2reg.checkpoint" in changed and config.hd2reg.checkpoint:
-        path = Path(config.hd2reg.checkpoint)
+        from ..model.packaged import resolve_checkpoint
+
+        path = resolve_checkpoint(config.hd2reg.checkpoint)
         if not path.is_file():
             return f"hd2reg.checkpoint: no file at {path}"
         if not zipfile.is_zipfile(path):

@@ -116,7 +116,7 @@ class FpfhRegistrar:
                       counts=counts, timings_ms=timings, evidence=evidence.as_dict())
         if best.fitness < c.min_fitness:
             return RegistrationResult.failure(f"ICP fitness {best.fitness:.3f} below {c.min_fitness}", **kwargs)
-        reason = degeneracy_reason(info) or accept(evidence, self.config)
+        reason = degeneracy_reason(info) or accept(evidence, self.config, with_prior=initial_guess is not None)
         if reason:
             return RegistrationResult.failure(reason, **kwargs)
         return RegistrationResult(T_target_source=T, success=True, **kwargs)

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,6 +35,7 @@ import numpy as np
 from ..config import Config
 from ..geometry.se3 import invert, rotation_angle_deg, transform_points
 from ..geometry.subsample import grid_subsample
+from ..model.packaged import resolve_checkpoint
 from .acceptance import Evidence, accept, alignment_evidence, transform_change
 from .degeneracy import degeneracy_reason, point_to_plane_information
 from .global_match import descriptor_matches, global_ransac, sample_by_score
@@ -44,7 +44,7 @@ from .result import RegistrationResult
 from .surface import Surface, gicp_align
 from .threadpools import limit_blas_threads
 
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "hd2reg_lidar.pt"
+SHIPPED_CHECKPOINT = resolve_checkpoint("")  # the default packaged model (model/packaged.py)
 
 
 @dataclass
@@ -91,7 +91,7 @@ class HD2RegRegistrar:
             from ..model.checkpoint import load_checkpoint, model_from_checkpoint
             from ..model.device import resolve_device
 
-            path = Path(self.config.hd2reg.checkpoint) if self.config.hd2reg.checkpoint else SHIPPED_CHECKPOINT
+            path = resolve_checkpoint(self.config.hd2reg.checkpoint)
             self.device = resolve_device(self.config.hd2reg.device)
             model, model_config = model_from_checkpoint(load_checkpoint(path), self.device)
         elif model is not None:
@@ -505,7 +505,7 @@ class HD2RegRegistrar:
         timings["acceptance"] = (time.perf_counter() - t0) * 1e3
         kwargs = dict(fitness=coarse.fitness, inlier_rmse=geo.overlap_rmse, information=info, counts=counts,
                       timings_ms=timings, evidence=evidence.as_dict())
-        reason = degeneracy_reason(info) or accept(evidence, self.config)
+        reason = degeneracy_reason(info) or accept(evidence, self.config, with_prior=initial_guess is not None)
         if reason:
             return RegistrationResult.failure(reason, **kwargs)
         return RegistrationResult(T_target_source=T, success=True,

@@ -55,3 +55,12 @@ def test_the_acceptance_table_is_embedded_when_docs_have_it(tmp_path):
     assert "## Acceptance: false accepts / false rejects" in text and "| hd2reg | 0 / 9 |" in text
     assert "Closest calls" not in text
     assert acceptance_section(tmp_path / "absent") == ""
+
+
+def test_hd2reg_only_leaves_the_peers_out(tmp_path):
+    full = Benchmark(tmp_path, None, frames=5, max_pairs=1, progress=False)
+    assert {n for n, _ in full.odometry_methods} > {OURS, OURS_REFINED}
+    assert "small_gicp (from identity)" in full.pair_functions()
+    judged = Benchmark(tmp_path, None, frames=5, max_pairs=1, progress=False, hd2reg_only=True)
+    assert {n for n, _ in judged.odometry_methods} == {OURS, OURS_REFINED}
+    assert set(judged.pair_functions()) == {OURS, OURS_REFINED}

@@ -9,24 +9,39 @@ import torch
 from hd2reg_ros.config import Config, ModelConfig
 from hd2reg_ros.geometry.se3 import invert, rre_deg, rte_m
 from hd2reg_ros.model.checkpoint import load_checkpoint, sha256
+from hd2reg_ros.model.packaged import PACKAGED_MODELS, packaged_model_path, resolve_checkpoint
+from hd2reg_ros.registration.factory import registrar_config_problem
 from hd2reg_ros.registration.hd2reg_registrar import SHIPPED_CHECKPOINT, HD2RegRegistrar
 from hd2reg_ros.train.synthetic_pairs import SyntheticPairDataset
 
-CARD = SHIPPED_CHECKPOINT.with_suffix(".json")
 
-
-def test_shipped_checkpoint_loads_and_matches_its_card():
-    assert SHIPPED_CHECKPOINT.is_file(), "the package must ship hd2reg_ros/weights/hd2reg_lidar.pt"
-    raw = torch.load(SHIPPED_CHECKPOINT, weights_only=True)
-    data = load_checkpoint(SHIPPED_CHECKPOINT)
+@pytest.mark.parametrize("name", sorted(PACKAGED_MODELS))
+def test_packaged_checkpoint_loads_and_matches_its_card(name):
+    path = packaged_model_path(name)
+    assert path.is_file(), f"the package must ship {path.name}"
+    raw = torch.load(path, weights_only=True)
+    data = load_checkpoint(path)
     assert raw["format"] == data["format"]
-    card = json.loads(CARD.read_text())
-    assert card["sha256"] == sha256(SHIPPED_CHECKPOINT)
+    card = json.loads(path.with_suffix(".json").read_text())
+    assert card["sha256"] == sha256(path)
     assert card["model_config"] == data["model_config"]
     assert card["steps"] == data["step"]
+    assert card["notes"]  # where, how and how long it was trained, and what was measured
     assert ModelConfig.model_validate(data["model_config"]).neighbor_limits  # calibrated limits travel with it
     assert data["optimizer"] is None  # inference file: no optimiser state
-    assert SHIPPED_CHECKPOINT.stat().st_size < 10_000_000
+    assert path.stat().st_size < 10_000_000
+
+
+def test_checkpoint_names_resolve_to_packaged_files_and_anything_else_is_a_path(tmp_path):
+    assert resolve_checkpoint("") == SHIPPED_CHECKPOINT == packaged_model_path("lidar")
+    assert resolve_checkpoint("lidar_v2") == packaged_model_path("lidar_v2")
+    assert resolve_checkpoint("runs/x/best.pt").as_posix() == "runs/x/best.pt"
+    with pytest.raises(KeyError, match="lidar_v2"):
+        packaged_model_path("lidar_v3")
+    assert registrar_config_problem(Config().with_overrides({"hd2reg.checkpoint": "lidar_v2"}),
+                                    {"hd2reg.checkpoint"}) == ""
+    assert "no file at lidar_v3" in registrar_config_problem(
+        Config().with_overrides({"hd2reg.checkpoint": "lidar_v3"}), {"hd2reg.checkpoint"})
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +52,9 @@ def held_out_pair():
     return ds[0]
 
 
-def test_shipped_model_registers_a_synthetic_pair(held_out_pair):
-    registrar = HD2RegRegistrar(Config())  # the default checkpoint is the shipped one
+@pytest.mark.parametrize("name", ["", *sorted(PACKAGED_MODELS)])
+def test_packaged_models_register_a_synthetic_pair(held_out_pair, name):
+    registrar = HD2RegRegistrar(Config().with_overrides({"hd2reg.checkpoint": name}))  # '': the default one
     s = held_out_pair
     result = registrar.register_prepared(registrar.prepare(s.src.astype(np.float64)),
                                          registrar.prepare(s.tgt.astype(np.float64)))

@@ -11,6 +11,7 @@ from hd2reg_ros.config import Config, ModelConfig
 from hd2reg_ros.geometry.se3 import (invert, random_transform, rre_deg, rte_m, transform_from_pose,
                                      transform_points)
 from hd2reg_ros.geometry.subsample import grid_subsample
+from hd2reg_ros.model.packaged import PACKAGED_MODELS
 from hd2reg_ros.registration.acceptance import TESTS, Evidence, accept, alignment_evidence, visibility
 from hd2reg_ros.registration.fpfh import FpfhRegistrar
 from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
@@ -68,6 +69,40 @@ def test_missing_evidence_a_disabled_section_and_the_backend_prefix():
     assert accept(evidence, off(fpfh_min_overlap=0.25)).startswith("acceptance: overlap")
     disabled = off(fpfh_min_overlap=0.25).with_overrides({"acceptance.enabled": False})
     assert accept(evidence, disabled) == ""
+
+
+def test_calls_with_a_prior_have_their_own_free_space_threshold():
+    evidence = good_evidence()
+    evidence.free_space_violation = 0.05  # between the no-prior threshold and the with-prior one
+    config = Config().with_overrides({"acceptance.hd2reg_max_free_space_violation": 0.03,
+                                      "acceptance.with_prior_max_free_space_violation": 0.07})
+    assert accept(evidence, config).startswith("acceptance: free-space violation 0.05 > 0.03")
+    assert accept(evidence, config, with_prior=True) == ""
+    tighter = config.with_overrides({"acceptance.with_prior_max_free_space_violation": 0.04})
+    assert accept(evidence, tighter, with_prior=True) == "acceptance: free-space violation 0.05 > 0.04"
+    fpfh_evidence = good_evidence("fpfh")
+    fpfh_evidence.free_space_violation = 0.05
+    assert accept(fpfh_evidence, config.with_overrides({"acceptance.fpfh_max_free_space_violation": 0.03}),
+                  with_prior=True) == ""
+
+
+@pytest.mark.parametrize("backend", ["hd2reg", "fpfh"])
+def test_both_backends_tell_acceptance_whether_the_call_had_a_prior(scene_pair, monkeypatch, backend):
+    import hd2reg_ros.registration.fpfh as fpfh_module
+    import hd2reg_ros.registration.hd2reg_registrar as hd2reg_module
+
+    module = hd2reg_module if backend == "hd2reg" else fpfh_module
+    seen = []
+    monkeypatch.setattr(module, "accept", lambda e, c, backend=None, with_prior=False: seen.append(with_prior) or "")
+    src, tgt, T_gt, _ = scene_pair
+    if backend == "hd2reg":
+        fs, ft = oracle_outputs(src, tgt, T_gt, np.random.default_rng(0), outlier_fraction=0.5)
+        for guess in (None, T_gt):
+            assert matcher().register_features(src, tgt, fs, ft, initial_guess=guess).success
+    else:
+        for guess in (None, T_gt):
+            assert fpfh().register(src, tgt, initial_guess=guess).success
+    assert seen and seen[0] is False and seen[-1] is True
 
 
 def test_evidence_round_trips_through_its_dict():
@@ -176,7 +211,8 @@ def test_out_of_domain_3dmatch_pair_is_rejected_by_both_backends(real_data):
     config = Config()
     src = clean_cloud(read_points(d / "cloud_bin_4.ply")[0], config.preprocess).xyz
     tgt = clean_cloud(read_points(d / "cloud_bin_0.ply")[0], config.preprocess).xyz
-    for registrar in (HD2RegRegistrar(config), FpfhRegistrar(config)):
+    registrars = [HD2RegRegistrar(config.with_overrides({"hd2reg.checkpoint": name})) for name in PACKAGED_MODELS]
+    for registrar in (*registrars, FpfhRegistrar(config)):
         result = registrar.register(src, tgt)
         assert not result.success, (registrar.name, result.evidence)
         assert result.reason
