@@ -99,6 +99,7 @@ from ..config import Config, bounds, describe, flatten
 from ..data.pointcloud2 import PointCloud2Error, decode_msg
 from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
 from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep, TrackedOdometry, make_odometry
+from ..model.packaged import describe_checkpoint
 from ..registration.factory import make_registrar, registrar_config_problem
 from ..registration.preprocess import clean_cloud
 from .sync import ApproximateTimeSync
@@ -491,7 +492,7 @@ class RegisterNode(Node):
             level = DiagnosticStatus.ERROR
         config = self.config
         values = {"mode": config.node.mode, "backend": config.registration.backend,
-                  **({"checkpoint": config.hd2reg.checkpoint or "<shipped>"}
+                  **({"checkpoint": describe_checkpoint(config.hd2reg.checkpoint)}
                      if config.registration.backend == "hd2reg" else {}),
                   "seed": str(config.registration.seed), "input_rate_hz": f"{rate:.2f}",
                   "processing_ms": f"{(sum(ms) / len(ms)) if ms else 0.0:.1f}",
@@ -581,7 +582,7 @@ class RegisterNode(Node):
             except Exception as e:  # keep the model that works; the parameter says what was asked for
                 self._failed_model = model
                 self.last_error = (f"registrar rebuild failed, still running checkpoint "
-                                   f"{self.config.hd2reg.checkpoint or '<shipped>'} on {self.config.hd2reg.device} "
+                                   f"{describe_checkpoint(self.config.hd2reg.checkpoint)} on {self.config.hd2reg.device} "
                                    f"({type(e).__name__}: {e})")
                 log.error(self.last_error)
                 self.counters["rebuild_failures"] += 1
@@ -590,7 +591,7 @@ class RegisterNode(Node):
                 self.odometry = self._new_odometry(registrar, new)
                 restart = "registrar rebuilt"
                 log.info(f"registrar rebuilt in {(time.perf_counter() - t0) * 1e3:.0f} ms: checkpoint "
-                         f"{new.hd2reg.checkpoint or '<shipped>'} on {registrar.device}")
+                         f"{describe_checkpoint(new.hd2reg.checkpoint)} on {registrar.device}")
         if self._failed_model is not None and self._failed_model == model:
             # Still asking for the model that failed: keep the active one in the configuration the worker uses.
             new = new.with_overrides({k: old_flat[k] for k in REBUILD_KEYS})

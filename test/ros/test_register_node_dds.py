@@ -238,7 +238,7 @@ def test_checkpoint_change_rebuilds_the_model_on_a_running_node(ros_env, tmp_pat
         params = tester.create_client(SetParameters, "/register_node/set_parameters")
         assert spin_until(tester, lambda: pub.get_subscription_count() == 1, 60), "node did not come up"
         assert params.wait_for_service(timeout_sec=10)
-        assert spin_until(tester, lambda: last_values(diags).get("checkpoint") == "<shipped>", 10)
+        assert spin_until(tester, lambda: last_values(diags).get("checkpoint") == "lidar (default)", 10)
         result = set_parameter(tester, params, "hd2reg.checkpoint", str(other))
         assert result.successful, result.reason
         assert spin_until(tester, lambda: last_values(diags).get("registrar_rebuilds") == "1", 30), \
