@@ -518,7 +518,8 @@ class OptimSection(_Section):
     seed: int = Field(0, ge=0, description="seed of sampling, augmentation and initialisation")
     threads: int = Field(0, ge=0, description="torch CPU threads (0 = torch default)")
     init_from: str = Field("", description="start from this checkpoint's weights and neighbour limits (fresh "
-                                           "optimiser and step 0); empty = random initialisation")
+                                           "optimiser and step 0): a file or a packaged model name (lidar, "
+                                           "lidar_v2); empty = random initialisation")
 
 
 class TrainConfig(_Section):

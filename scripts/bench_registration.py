@@ -98,13 +98,14 @@ def odometry_timing(sequence: Path, checkpoint: str, frames: int) -> list:
     from hd2reg_ros.data.kitti import KittiSequence
     from hd2reg_ros.model.checkpoint import load_checkpoint, model_from_checkpoint
     from hd2reg_ros.odometry import Odometry
-    from hd2reg_ros.registration.hd2reg_registrar import SHIPPED_CHECKPOINT, HD2RegRegistrar
+    from hd2reg_ros.model.packaged import resolve_checkpoint
+    from hd2reg_ros.registration.hd2reg_registrar import HD2RegRegistrar
 
     seq = KittiSequence(sequence)
     scans = [(int(seq.times_ns[i]), seq.scan(i)[0]) for i in range(frames)]
     rows = []
     for norm in ("instance", "cloud_instance"):
-        data = load_checkpoint(checkpoint or SHIPPED_CHECKPOINT)  # the norms hold no weights: any norm loads
+        data = load_checkpoint(resolve_checkpoint(checkpoint))  # the norms hold no weights: any norm loads
         data["model_config"] = {**data["model_config"], "norm": norm}
         model, mc = model_from_checkpoint(data, "cpu")
         odo = Odometry(HD2RegRegistrar(Config(), model=model, model_config=mc), Config())

@@ -25,6 +25,7 @@ from ..data.json_strict import dumps_strict
 from ..model.checkpoint import load_checkpoint, save_checkpoint
 from ..model.device import resolve_device
 from ..model.hd2reg import HD2RegNet, parameter_count
+from ..model.packaged import resolve_checkpoint
 from ..model.losses import HD2RegLoss, LossConfig
 from ..model.pyramid import calibrate_neighbor_limits
 from . import distributed as ddp
@@ -164,7 +165,7 @@ class Trainer:
         if state is not None:
             self.model_config = ModelConfig.model_validate(state["model_config"])
         elif self.config.optim.init_from:
-            init = load_checkpoint(self.config.optim.init_from)
+            init = load_checkpoint(resolve_checkpoint(self.config.optim.init_from))  # a path or a packaged name
             # The recipe's architecture, the initial model's calibrated limits (the weights do not depend on them).
             limits = self.model_config.neighbor_limits or init["model_config"]["neighbor_limits"]
             self.model_config = self.model_config.model_copy(update={"neighbor_limits": list(limits)})

@@ -77,3 +77,11 @@ def test_init_from_starts_at_step_zero_from_the_given_weights(tmp_path, restore_
     wider.optim = config.optim
     with pytest.raises(ValueError, match="does not fit"):
         Trainer(wider, tmp_path / "bad", device="cpu", progress=False)._build(resume=False)
+
+
+def test_init_from_takes_a_packaged_model_name(tmp_path, restore_threads):
+    """'lidar_v2' resolves to the packaged file: it loads (and then does not fit the tiny recipe's widths)."""
+    config = tiny_config().model_copy(deep=True)
+    config.optim = config.optim.model_copy(update={"init_from": "lidar_v2"})
+    with pytest.raises(ValueError, match="optim.init_from lidar_v2 does not fit"):
+        Trainer(config, tmp_path / "named", device="cpu", progress=False)._build(resume=False)
