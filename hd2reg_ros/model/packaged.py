@@ -34,8 +34,3 @@ def resolve_checkpoint(value: str) -> Path:
     if value in PACKAGED_MODELS:
         return packaged_model_path(value)
     return Path(value)
-
-
-def describe_checkpoint(value: str) -> str:
-    """``hd2reg.checkpoint`` as logs and diagnostics show it: '' -> 'lidar (default)', else the value."""
-    return value or f"{DEFAULT_MODEL} (default)"

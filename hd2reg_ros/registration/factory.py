@@ -21,6 +21,13 @@ def make_registrar(config: Config):
     raise ValueError(f"unknown registration backend {backend!r}")
 
 
+def describe_checkpoint(value: str) -> str:
+    """``hd2reg.checkpoint`` as logs and diagnostics show it: '' -> 'lidar (default)', else the value."""
+    from ..model.packaged import DEFAULT_MODEL
+
+    return value or f"{DEFAULT_MODEL} (default)"
+
+
 def registrar_config_problem(config: Config, changed: set[str] | frozenset[str] = frozenset()) -> str:
     """What the schema cannot check about the keys in ``changed``, cheaply (no model loading): the checkpoint is
     an existing torch archive and the device exists. '' when fine; else a one-line reason."""

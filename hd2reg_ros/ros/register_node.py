@@ -99,8 +99,7 @@ from ..config import Config, bounds, describe, flatten
 from ..data.pointcloud2 import PointCloud2Error, decode_msg
 from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
 from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep, TrackedOdometry, make_odometry
-from ..model.packaged import describe_checkpoint
-from ..registration.factory import make_registrar, registrar_config_problem
+from ..registration.factory import describe_checkpoint, make_registrar, registrar_config_problem
 from ..registration.preprocess import clean_cloud
 from .sync import ApproximateTimeSync
 
