@@ -37,6 +37,7 @@ HELD_OUT = ((990, "urban", False), (991, "suburban", True))  # odometry and pair
 HELD_OUT_PAIRS = ((992, "urban", False), (993, "suburban", False), (994, "road", False),
                   (995, "urban", True))  # pairs only: more pairs make the RR figure finer than 1/17
 OURS, OURS_REFINED = "HD2Reg (paper: SVD)", "HD2Reg + GICP (default)"
+HD2REG_METHODS = (OURS, OURS_REFINED)  # the rows that depend on the model (--hd2reg-only)
 FPFH = "FPFH+RANSAC+ICP"
 PEERS = {"KISS-ICP": KissIcpOdometry, "small_gicp": SmallGicpOdometry}
 ODOMETRY_FEEDS = ("every frame", "every 5th", "drops + 2 s hole")
@@ -183,7 +184,7 @@ class Benchmark:
         # the run's).
         self.hd2reg_only = hd2reg_only
         if hd2reg_only:
-            self.odometry_methods = [(n, s) for n, s in self.odometry_methods if n in (OURS, OURS_REFINED)]
+            self.odometry_methods = [(n, s) for n, s in self.odometry_methods if n in HD2REG_METHODS]
         self._pair_results: dict[str, list] = {}  # method -> PairRows over every sequence, for the total row
 
     @property
@@ -242,7 +243,7 @@ class Benchmark:
     def pair_functions(self) -> dict:
         """Method name -> ``(source, target) -> (T, ok, reason)`` for the pair and real-scan tables."""
         functions = {name: registrar_function(r) for name, r in self.registrars.items()
-                     if not self.hd2reg_only or name in (OURS, OURS_REFINED)}
+                     if not self.hd2reg_only or name in HD2REG_METHODS}
         if not self.hd2reg_only:
             functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
         return functions

@@ -29,8 +29,5 @@ def packaged_model_path(name: str) -> Path:
 def resolve_checkpoint(value: str) -> Path:
     """``hd2reg.checkpoint`` -> a path: '' = the default packaged model, a packaged name = its file, else the
     value as a path (whether it exists is the caller's check: ``registrar_config_problem`` / ``load_checkpoint``)."""
-    if not value:
-        return packaged_model_path(DEFAULT_MODEL)
-    if value in PACKAGED_MODELS:
-        return packaged_model_path(value)
-    return Path(value)
+    name = value or DEFAULT_MODEL
+    return packaged_model_path(name) if name in PACKAGED_MODELS else Path(value)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import zipfile
 
 from ..config import Config
+from ..model.packaged import DEFAULT_MODEL, resolve_checkpoint
 
 
 def make_registrar(config: Config):
@@ -23,8 +24,6 @@ def make_registrar(config: Config):
 
 def describe_checkpoint(value: str) -> str:
     """``hd2reg.checkpoint`` as logs and diagnostics show it: '' -> 'lidar (default)', else the value."""
-    from ..model.packaged import DEFAULT_MODEL
-
     return value or f"{DEFAULT_MODEL} (default)"
 
 
@@ -32,8 +31,6 @@ def registrar_config_problem(config: Config, changed: set[str] | frozenset[str] 
     """What the schema cannot check about the keys in ``changed``, cheaply (no model loading): the checkpoint is
     an existing torch archive and the device exists. '' when fine; else a one-line reason."""
     if "hd2reg.checkpoint" in changed and config.hd2reg.checkpoint:
-        from ..model.packaged import resolve_checkpoint
-
         path = resolve_checkpoint(config.hd2reg.checkpoint)
         if not path.is_file():
             return f"hd2reg.checkpoint: no file at {path}"
