@@ -49,6 +49,7 @@ def cmd_bag(args: argparse.Namespace) -> int:
 
 def cmd_odometry(args: argparse.Namespace) -> int:
     from .data.sequence_source import open_sequence
+    from .eval.frame_record import write_frames_csv
     from .eval.odometry_report import format_metrics_table, write_odometry_outputs
     from .geometry.se3 import invert
     from .odometry import make_odometry, run_sequence
@@ -90,8 +91,10 @@ def cmd_odometry(args: argparse.Namespace) -> int:
                                             "deskew": {"mode": config.preprocess.deskew,
                                                        **odom.deskewer.counts},
                                             "path_counts": run.status_counts(with_path=True)})
+    write_frames_csv(Path(args.out) / "frames.csv", run.steps, range(0, len(run.steps) * step, step))
     print(format_metrics_table(metrics))
-    print(f"wrote {Path(args.out).resolve()}/{{poses_kitti.txt, poses_tum.txt, metrics.json, trajectory.png}}")
+    print(f"wrote {Path(args.out).resolve()}/{{poses_kitti.txt, poses_tum.txt, metrics.json, trajectory.png, "
+          f"frames.csv}}")
     return 0
 
 
@@ -276,7 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     o = sub.add_parser("odometry", help="offline odometry over a KITTI sequence folder or a ROS 1/ROS 2 bag")
     o.add_argument("input", help="KITTI sequence folder, ROS 1 .bag file, or ROS 2 bag (folder, .mcap, .db3)")
-    o.add_argument("--out", required=True, help="output folder for poses, metrics.json, trajectory.png")
+    o.add_argument("--out", required=True, help="output folder for poses, metrics.json, trajectory.png and "
+                                                "frames.csv (one row per input frame)")
     o.add_argument("--backend", choices=["fpfh", "hd2reg"], default="hd2reg")
     o.add_argument("--checkpoint", default=None, help="HD2Reg model (default: the one shipped in the package)")
     o.add_argument("--step", type=int, default=None, help="register every K-th frame (default: config)")

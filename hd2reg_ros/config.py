@@ -106,11 +106,18 @@ class OdometryConfig(_Section):
                                                                  "odometry.keyframe_distance_m=10) [m]")
     keyframe_rotation_deg: float = Field(30.0, gt=0.0, description="tracked: ... or after this rotation [deg]")
     keyframe_interval_sec: float = Field(5.0, gt=0.0, description="tracked: ... or after this time [s]")
+    keyframe_correction_max_pct: float = Field(3.0, ge=0.0, description="tracked: a keyframe check corrects the "
+                                               "tracking only within 3x the base tolerances plus this percentage "
+                                               "of the keyframes' distance (a plausible tracking drift), and only "
+                                               "when its pose fits the keyframe pair at least as well as the "
+                                               "tracked one (odometry/keyframe_evidence.py) [%]")
+    keyframe_correction_max_deg_per_m: float = Field(0.05, ge=0.0, description="tracked: ... and this rotation "
+                                                     "per metre between the keyframes [deg/m]")
     keyframe_check: Literal["async", "sync", "off"] = Field(
         "async", description="tracked: the HD2Reg check at keyframes runs beside the tracking (async: the answer "
                              "lands a few frames later, latency stays the tracking's), inline (sync: "
-                             "deterministic, that frame pays HD2Reg's time) or not at all; a disagreement "
-                             "beyond 3x the base tolerances is counted and re-anchors on the HD2Reg result")
+                             "deterministic, that frame pays HD2Reg's time) or not at all; HD2Reg's result "
+                             "corrects the tracking only when the evidence prefers it (keyframe_correction_*)")
     max_speed_mps: float = Field(50.0, gt=0.0, description="absolute limit: faster motion is implausible "
                                                            "(180 km/h; 5 m per frame at 10 Hz) [m/s]")
     max_angular_rate_dps: float = Field(90.0, gt=0.0, description="absolute limit: faster rotation is implausible "
@@ -312,6 +319,12 @@ class AcceptanceConfig(_Section):
                                                        "threshold in place of the backend's. 0.07 lowered the "
                                                        "drift of distorted hand-held walks but published more bad "
                                                        "steps (README), so the default stays the pairs' 0.03")
+    object_max_extent_m: float = Field(8.0, ge=0.0, description="both backends: free-space violations that form "
+                                       "a cluster no wider than this (and no taller than object_max_height_m) are "
+                                       "set aside as an object that moved between the scans (a car, a cyclist, "
+                                       "a pedestrian) before the free-space test; 0: every violation counts [m]")
+    object_max_height_m: float = Field(3.0, ge=0.0, description="both backends: the vertical extent such a "
+                                       "cluster may have [m]")
 
 
 class NodeConfig(_Section):

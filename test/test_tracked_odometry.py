@@ -1,6 +1,6 @@
 """The tracked strategy on a synthetic drive through a structured scene: local-map tracking, the registrar as
-global stage after a stamp gap and a degenerate frame, keyframe checks (counted, re-anchoring on a
-disagreement), and the strategy key choosing the tracker."""
+global stage after a stamp gap and a degenerate frame, keyframe checks (counted; a correction applied only where
+the evidence prefers it, and told by the step), and the strategy key choosing the tracker."""
 
 import numpy as np
 import pytest
@@ -112,17 +112,46 @@ def test_keyframe_checks_are_counted_and_agree_on_a_good_track(world):
     assert odom.counters["keyframe_disagreements"] == 0 and odom.counters["keyframe_check_failures"] == 0
 
 
-def test_a_keyframe_disagreement_is_counted_and_re_anchors_on_the_registrar(world):
+def test_a_planted_wrong_keyframe_correction_is_not_applied(world):
+    # The registrar answers every keyframe check 1.3 m off in z (and the first motion's check right): the issue's
+    # relief failure, where such results passed acceptance and were applied as the more accurate motion. The
+    # evidence (a plausible drift over 4 m, the fit of both poses on the keyframe pair) keeps the tracking.
     cfg = config(**{"odometry.keyframe_distance_m": 4.0})
     planted = np.eye(4)
-    planted[:3, 3] = [0.0, 1.0, 0.0]  # the registrar says: 1 m to the left of where the tracking is
+    planted[:3, 3] = [0.0, 0.0, 1.3]
     odom = TrackedOdometry(GroundTruthRegistrar(world, cfg, plant=planted), cfg)
     steps = run(odom, world)
-    assert odom.counters["keyframe_disagreements"] >= 1
-    flagged = [i for i, s in steps.items() if "re-anchored on the registrar" in s.reason]
-    assert flagged and steps[flagged[0]].status == OK
-    # After the first re-anchor the trajectory follows the registrar's keyframe: ~1 m from the truth.
-    assert error(world, steps, flagged[0])[0] > 0.8
+    assert odom.counters["keyframe_disagreements"] >= 2
+    assert odom.counters["keyframe_corrections_refused"] == odom.counters["keyframe_disagreements"]
+    # Only the first motion's check (right, millimetres from the tracking) may correct anything.
+    assert odom.counters["keyframe_corrections"] <= 1 and odom.counters["keyframe_correction_max_m"] < 0.01
+    told = [s for s in steps.values() if "tracking kept" in s.reason]
+    assert len(told) == 3 and all("registrar off the tracking by 1.30 m" in s.reason for s in told)
+    assert all("0.0" in s.correction for s in steps.values() if s.correction)
+    assert max(error(world, steps, i)[0] for i in steps) < 0.05  # the poses stay the tracking's, right
+
+
+def test_a_small_right_correction_is_applied_and_told_by_the_step(world):
+    # The tracking is pushed 0.25 m sideways once (a scan mis-registered inside the gate's tolerance); the next
+    # keyframe check, right, fits the pair better and is within a plausible drift: applied, counted with its size,
+    # and the step that follows says it was corrected.
+    cfg = config(**{"odometry.keyframe_distance_m": 4.0})
+    odom = TrackedOdometry(GroundTruthRegistrar(world, cfg), cfg)
+    _, poses, stamps = world
+    steps = {}
+    for i in range(FRAMES):
+        steps[i] = odom.add(int(stamps[i]), scan(world, i))
+        if i == 5:
+            shift = np.eye(4)
+            shift[:3, 3] = [0.0, 0.25, 0.0]
+            odom._last = (odom._last[0], shift @ odom._last[1])
+            odom._last_pose = shift @ odom._last_pose
+            odom.map.transform(shift)
+    odom.close()
+    corrected = [i for i, s in steps.items() if "re-anchored on the registrar by 0.2" in s.correction]
+    assert len(corrected) == 1 and corrected[0] > 5 and steps[corrected[0]].status == OK
+    assert 0.15 < odom.counters["keyframe_correction_max_m"] < 0.35
+    assert error(world, steps, FRAMES - 1)[0] < 0.1
 
 
 def test_a_short_gap_is_tracked_and_checked_by_the_registrar_at_once(world):
@@ -213,8 +242,8 @@ def test_a_rotation_a_hair_off_orthogonal_does_not_abort_the_process(world):
 def test_a_jump_tracking_absorbs_is_caught_by_the_next_keyframe_check(world):
     # From stamp 15 on, the scans are those 5 frames (2.5 m) ahead: a mis-stamped or kidnapped sensor. On this
     # ground-dominated scene ICP from the prediction settles inside the gate's tolerance, 2.3 m from the truth:
-    # tracking alone cannot tell. The next keyframe check (every 4 m here) disagrees, is counted and re-anchors:
-    # from there the poses are right again.
+    # tracking alone cannot tell. The next keyframe check (every 4 m here) disagrees beyond a plausible drift but
+    # fits the keyframe pair clearly better: counted, applied and told by the step; from there the poses are right.
     cfg = config(**{"odometry.keyframe_distance_m": 4.0})
     reg = GroundTruthRegistrar(world, cfg)
     odom = TrackedOdometry(reg, cfg)
@@ -225,8 +254,9 @@ def test_a_jump_tracking_absorbs_is_caught_by_the_next_keyframe_check(world):
         steps.append((i, odom.add(int(stamps[k]), scan(world, i))))
     odom.close()
     assert odom.counters["keyframe_disagreements"] == 1
-    caught = next(k for k, (_, s) in enumerate(steps) if "re-anchored on the registrar" in s.reason)
-    assert caught > 15 and "tracking off the registrar by 2." in steps[caught][1].reason
+    caught = next(k for k, (_, s) in enumerate(steps) if "re-anchored on the registrar by 2." in s.correction)
+    assert caught > 15
+    assert "fitting the keyframes clearly better" in steps[caught][1].correction
     for i, s in steps[caught:]:
         assert rte_m(s.T_world_frame, invert(poses[0]) @ poses[i]) < 0.1
 

@@ -27,6 +27,7 @@ from ..odometry import make_odometry, run_sequence
 from ..registration.factory import make_registrar
 from ..registration.hd2reg_registrar import HD2RegRegistrar
 from ..registration.preprocess import clean_cloud
+from .frame_record import write_frames_csv
 from .odometry_feeds import bad_steps, feed_indices
 from .odometry_report import write_odometry_outputs
 from .pair_protocol import kitti_protocol_pairs, registrar_function, run_pair_protocol, summarise_pairs
@@ -224,6 +225,7 @@ class Benchmark:
                     config = self.configs[name].with_overrides({"odometry.strategy": strategy})
                     run = run_sequence(make_odometry(counting, config), frames(), total=len(idx),
                                        progress=self.progress)
+                    write_frames_csv(out / "frames.csv", run.steps, idx)
                     stamps, poses, ms, frames_used = run.stamps_ns, run.poses, run.frame_ms, np.asarray(idx)[run.kept]
                     status = run.status_counts(with_path=True)
                     bad = bad_steps(stamps, poses, seq.poses_lidar, frames_used, run.statuses, run.anchors_ns)

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -75,6 +75,10 @@ class OdometryStep:
     processing_ms: float = 0.0
     anchor_stamp_ns: int | None = None  # ok: the frame this pose was measured from; else the anchor predicted from
     path: str = ""  # what produced the pose: track (local map), register (the registrar), predict (motion model)
+    # Registrar calls counted while adding this frame (FrameTracker.add, from ``counters``; an async keyframe
+    # check counts at the frame that applies its result).
+    registrar_calls: int = 0
+    correction: str = ""  # a keyframe correction applied at this step, e.g. "keyframe 123: 0.12 m / 0.3 deg"
 
 
 @dataclass
@@ -97,20 +101,26 @@ class _Candidate:
 class FrameTracker(ABC):
     """What every tracker shares: ``add`` (timed) and the admission of a frame (stamp order, deskew, cleaning,
     enough points). Subclasses set ``config``, ``bridge_sparse``, ``motion``, ``deskewer``, ``_rng``,
-    ``_last_stamp`` and implement ``_add``."""
+    ``_last_stamp``, ``counters`` (totals for the diagnostics, ``registrar_calls`` among them) and implement
+    ``_add``."""
 
     config: Config
     bridge_sparse: bool
     motion: MotionModel
     deskewer: Deskew
+    counters: dict[str, int]
 
     def add(self, stamp_ns: int, xyz: np.ndarray, point_times_ns: np.ndarray | None = None) -> OdometryStep:
         """Register one frame. xyz: (N, 3) sensor frame; point_times_ns: (N,) each point's time in ns relative to
         ``stamp_ns`` (a motion-distorted sweep, deskewed per ``preprocess.deskew``), or None. Never raises for bad
         clouds; returns a status instead."""
+        before = getattr(self, "counters", {})
+        calls = before.get("registrar_calls", 0)
         t0 = time.perf_counter()
         step = self._add(int(stamp_ns), xyz, point_times_ns)
         step.processing_ms = (time.perf_counter() - t0) * 1e3
+        after = getattr(self, "counters", {})  # a reset inside ``_add`` replaces the dict: count from zero then
+        step.registrar_calls = after.get("registrar_calls", 0) - (calls if after is before else 0)
         return step
 
     @abstractmethod
@@ -170,8 +180,16 @@ class Odometry(FrameTracker):
         self.deskewer = Deskew()
         self.reset()
 
+    def add(self, stamp_ns: int, xyz: np.ndarray, point_times_ns: np.ndarray | None = None) -> OdometryStep:
+        step = super().add(stamp_ns, xyz, point_times_ns)
+        self.counters[step.status] += 1
+        return step
+
     def reset(self) -> None:
         """Forget all state; the next frame becomes the new origin."""
+        # Totals like the tracked strategy's (the node publishes them as odometry_*): frames after the origin,
+        # registrar calls, and every frame given to ``add`` by the status it got.
+        self.counters = {"frames": 0, "registrar_calls": 0, **dict.fromkeys((INIT, OK, BRIDGED, LOST, REJECTED), 0)}
         self._anchor: _Anchor | None = None
         self._candidate: _Candidate | None = None
         self.motion.reset()
@@ -203,6 +221,7 @@ class Odometry(FrameTracker):
         c = self.config.odometry
         self._last_stamp = stamp_ns
         self._index += 1
+        self.counters["frames"] += 1
         anchor = self._anchor
         dt = (stamp_ns - anchor.stamp_ns) * 1e-9
         predicted = self.motion.predict(dt)  # T_anchor_frame
@@ -211,6 +230,7 @@ class Odometry(FrameTracker):
 
         prepared = self.registrar.prepare(cloud.xyz)
         self._prepared_waiting = self._waiting
+        self.counters["registrar_calls"] += 1
         result = self.registrar.register_prepared(prepared, anchor.prepared,
                                                   predicted if c.use_prior_as_initial_guess else None)
         tol = self.motion.tolerance(c, anchor.stamp_ns, dt)
@@ -242,6 +262,7 @@ class Odometry(FrameTracker):
         dt_cand = (cand.stamp_ns - self._anchor.stamp_ns) * 1e-9
         dt_on = (stamp_ns - cand.stamp_ns) * 1e-9
         guess = self.motion.predict(dt_on, self.motion.twist_of(cand.T_anchor_frame, dt_cand))
+        self.counters["registrar_calls"] += 1
         onward = self.registrar.register_prepared(prepared, cand.prepared,
                                                   guess if c.use_prior_as_initial_guess else None)
         why = gate.closure(c, cand.T_anchor_frame, direct, onward)
@@ -301,7 +322,8 @@ class Odometry(FrameTracker):
 
 @dataclass
 class SequenceRun:
-    """What ``run_sequence`` collected: one entry per input frame that got a pose."""
+    """What ``run_sequence`` collected: one entry per input frame that got a pose, and ``steps``: every input
+    frame's step, rejected ones included (the per-frame record, ``eval.frame_record``)."""
 
     stamps_ns: np.ndarray  # (M,) int64
     poses: np.ndarray  # (M, 4, 4) T_world_frame
@@ -311,6 +333,9 @@ class SequenceRun:
     rejected: list[tuple[int, str]]  # (input index, reason) of frames without a pose
     paths: list[str] = field(default_factory=list)  # (M,) OdometryStep.path of each pose
     anchors_ns: list[int | None] = field(default_factory=list)  # (M,) OdometryStep.anchor_stamp_ns of each pose
+    # (N,) one per input frame, ``result`` dropped: nothing downstream reads it, and a long run would hold every
+    # registration's record.
+    steps: list[OdometryStep] = field(default_factory=list)
 
     def status_counts(self, with_path: bool = False) -> dict[str, int]:
         """Frames per status (``with_path``: per status/path, e.g. ``ok/track``)."""
@@ -328,11 +353,12 @@ def run_sequence(odometry: Odometry, frames, total: int | None = None, progress:
     bar; nothing is dropped silently."""
     from tqdm import tqdm
 
-    stamps, poses, times, statuses, kept, rejected, paths, anchors = [], [], [], [], [], [], [], []
+    stamps, poses, times, statuses, kept, rejected, paths, anchors, steps = [], [], [], [], [], [], [], [], []
     bar = tqdm(frames, total=total, disable=not progress, unit="frame", desc="odometry")
     for i, frame in enumerate(bar):
         stamp_ns, xyz = frame[0], frame[1]
         step = odometry.add(stamp_ns, xyz, frame[2] if len(frame) > 2 else None)
+        steps.append(replace(step, result=None))
         if step.T_world_frame is None:
             rejected.append((i, step.reason))
             continue
@@ -348,4 +374,4 @@ def run_sequence(odometry: Odometry, frames, total: int | None = None, progress:
     odometry.close()
     return SequenceRun(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4),
                        np.array(times), statuses, np.array(kept, dtype=np.int64), rejected, paths,
-                       anchors)
+                       anchors, steps)

@@ -30,11 +30,15 @@ as the ``every_frame`` :class:`~.odometry.Odometry`; ``OdometryStep.path`` says 
   at the prediction, has 1.95 % (docs/BENCHMARKS.md).
 
 Keyframes (every ``keyframe_distance_m`` of travel, ``keyframe_rotation_deg`` of rotation or
-``keyframe_interval_sec``): the registrar registers the new keyframe onto the previous one and compares with the tracked motion between them. An accepted result re-anchors the keyframe
-on it (the more accurate motion: keyframes chain on the registrar), moving the current pose and the map by the
-same rigid correction; a disagreement beyond three results' noise (3x ``base_translation_m`` /
-``base_rotation_deg``) is counted and told in the next step's reason; a failed check is counted and changes
-nothing. ``keyframe_check: async`` runs the check on a worker thread beside the tracking (one at a time: when
+``keyframe_interval_sec``): the registrar registers the new keyframe onto the previous one and compares with the
+tracked motion between them. Neither side is trusted by rank (:mod:`.keyframe_evidence`): the registrar's result
+corrects the tracking only when it is a plausible drift (3x ``base_translation_m`` / ``base_rotation_deg`` plus
+``keyframe_correction_max_pct`` % of the keyframes' distance, ``keyframe_correction_max_deg_per_m``) and fits the
+keyframe pair at least as well as the tracked motion. Applied, the keyframe re-anchors on it, moving the current
+pose and the map by the same rigid correction, and the next published step says so (``OdometryStep.correction``);
+refused, nothing changes and the next step's reason tells why. Disagreements beyond three results' noise,
+corrections (with the largest size) and refusals are counted; a failed check is counted and changes nothing.
+``keyframe_check: async`` runs the check on a worker thread beside the tracking (one at a time: when
 the next keyframe is due first, the tracking waits for it; the registrar is locked, so a re-localisation waits
 too), ``sync`` inline. ``counters`` has the totals.
 """
@@ -54,6 +58,7 @@ from ..registration.preprocess import CleanedCloud
 from ..registration.result import RegistrationResult
 from . import gate
 from .deskew import Deskew
+from .keyframe_evidence import judge_correction
 from .local_map import LocalMap, first_motion
 from .motion_model import MotionModel, deviation
 from .odometry import BRIDGED, INIT, LOST, OK, FrameTracker, OdometryStep, PreparedRegistrar
@@ -110,9 +115,12 @@ class TrackedOdometry(FrameTracker):
         self._candidate: _Candidate | None = None
         self._waiting = self._first_raw = None  # frames with times admitted before a velocity was known
         self._note = ""  # what a finished keyframe check did, told in the next step's reason
+        self._correction = ""  # a correction it applied, told in the next published step's ``correction``
         self._rng = np.random.default_rng(self.config.registration.seed)
         self.counters = {"frames": 0, "tracked": 0, "tracking_rejected": 0, "registrar_calls": 0, "keyframes": 0,
                          "keyframe_checks": 0, "keyframe_disagreements": 0, "keyframe_check_failures": 0,
+                         "keyframe_corrections": 0, "keyframe_corrections_refused": 0,
+                         "keyframe_correction_max_m": 0.0, "keyframe_correction_max_deg": 0.0,
                          "sweep_twist_measured": 0, "sweep_twist_kept": 0}
 
     def reseed(self, seed: int) -> None:
@@ -333,10 +341,15 @@ class TrackedOdometry(FrameTracker):
         note, self._note = self._note, ""
         reason = "; ".join(r for r in (note, reason) if r)
         step = OdometryStep(stamp_ns, OK, T_world, invert(self._last_pose) @ T_world, reason, result, 0.0,
-                            last_ns, path)
+                            last_ns, path, correction=self._take_correction())
         self._last, self._last_pose, self._last_xyz = (stamp_ns, T_world), T_world, xyz
         self._candidate = None
         return step
+
+    def _take_correction(self) -> str:
+        """The keyframe correction applied since the last published step ('' when none): the step says so."""
+        correction, self._correction = self._correction, ""
+        return correction
 
     def _relocalise(self, stamp_ns: int, xyz: np.ndarray, prepared: Any, T_world: np.ndarray,
                     restart_map: bool = False) -> None:
@@ -359,7 +372,7 @@ class TrackedOdometry(FrameTracker):
         if self.motion.within_horizon(self.config.odometry, dt):
             self._last_pose = predicted
             return OdometryStep(stamp_ns, BRIDGED, predicted, invert(previous) @ predicted, reason, result, 0.0,
-                                last_ns, PREDICT)
+                                last_ns, PREDICT, correction=self._take_correction())
         reason = f"{reason} ({dt:.2f} s without an accepted measurement, beyond max_bridge_sec)"
         pose, on_map = self._place_lost(xyz, predicted, dt) if xyz is not None else (predicted, False)
         if on_map:
@@ -369,7 +382,8 @@ class TrackedOdometry(FrameTracker):
             self._candidate = None
             self._relocalise(stamp_ns, xyz, prepared, pose, restart_map=not on_map)
         self._last_pose = pose
-        return OdometryStep(stamp_ns, LOST, pose, invert(previous) @ pose, reason, result, 0.0, last_ns, PREDICT)
+        return OdometryStep(stamp_ns, LOST, pose, invert(previous) @ pose, reason, result, 0.0, last_ns, PREDICT,
+                            correction=self._take_correction())
 
     def _place_lost(self, xyz: np.ndarray, predicted: np.ndarray, dt: float) -> tuple[np.ndarray, bool]:
         """Where a lost frame re-anchors: ICP onto the local map from the prediction, wide then fine, when it
@@ -445,7 +459,8 @@ class TrackedOdometry(FrameTracker):
             future.result()
 
     def _apply_check(self, new: _Keyframe, old: _Keyframe, outcome: tuple[Any, RegistrationResult]) -> None:
-        """Compare the registrar's keyframe motion with the tracked one; re-anchor on a disagreement."""
+        """Compare the registrar's keyframe motion with the tracked one; correct the tracking only when the
+        evidence prefers the registrar's (:func:`.keyframe_evidence.judge_correction`)."""
         prepared, result = outcome
         self.counters["registrar_calls"] += 1
         self.counters["keyframe_checks"] += 1
@@ -458,16 +473,25 @@ class TrackedOdometry(FrameTracker):
             self._note = f"keyframe check at {new.stamp_ns} failed ({result.reason}): tracking kept"
             return
         c = self.config.odometry
-        dev_m, dev_deg = deviation(result.T_target_source, invert(old.T_world) @ new.T_world)
-        # The registrar's keyframe-to-keyframe motion is the more accurate one (GICP on a ~10 m pair); keyframes
-        # chain on it, the map and the current pose move with the correction, rigidly.
+        tracked = invert(old.T_world) @ new.T_world
+        decision = judge_correction(old.xyz, new.xyz, result.T_target_source, tracked, c)
+        if decision.dev_m > 3.0 * c.base_translation_m or decision.dev_deg > 3.0 * c.base_rotation_deg:
+            self.counters["keyframe_disagreements"] += 1
+        if not decision.apply:
+            self.counters["keyframe_corrections_refused"] += 1
+            self._note = f"keyframe check at {new.stamp_ns}: {decision.why}"
+            return
+        # Keyframes chain on the registrar's motion where the evidence prefers it; the map and the current pose
+        # move with the correction, rigidly.
         correction = old.T_world @ result.T_target_source @ invert(new.T_world)
         new.T_world = correction @ new.T_world
         last_ns, T_last = self._last
         self._last = (last_ns, correction @ T_last)
         self._last_target = None
         self.map.transform(correction)
-        if dev_m > 3.0 * c.base_translation_m or dev_deg > 3.0 * c.base_rotation_deg:
-            self.counters["keyframe_disagreements"] += 1
-            self._note = (f"keyframe check at {new.stamp_ns}: tracking off the registrar by {dev_m:.2f} m / "
-                          f"{dev_deg:.1f} deg, re-anchored on the registrar's result")
+        self.counters["keyframe_corrections"] += 1
+        self.counters["keyframe_correction_max_m"] = max(self.counters["keyframe_correction_max_m"],
+                                                          round(decision.dev_m, 3))
+        self.counters["keyframe_correction_max_deg"] = max(self.counters["keyframe_correction_max_deg"],
+                                                            round(decision.dev_deg, 3))
+        self._correction = f"keyframe check at {new.stamp_ns}: {decision.why}"

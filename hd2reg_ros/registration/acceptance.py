@@ -51,6 +51,17 @@ STRUCTURE_MAX_ABS_NZ = 0.7  # |n_z| below this (in the target frame): a non-hori
 NORMAL_AGREEMENT_COS = math.cos(math.radians(30.0))
 VISIBILITY_BIN_DEG = 1.0  # the target's range image: bins of this size in azimuth and elevation
 VISIBILITY_MAX_DILATION = 6  # a near voxel covers up to this many bins each side of its own
+# An object that moved leaves a dense cluster of violations (a car side at 0.3 m voxels: tens of points); a few
+# scattered points are not set aside, they count as before.
+OBJECT_MIN_POINTS = 8
+# Objects that moved are a small part of what two scans of one place share: on the real MulRan keyframes with
+# traffic they held up to 15 % of the visible structure of right poses. When object-sized clusters hold more than
+# this, nothing is set aside (two unrelated scenes of boxes and poles put 55 % there in two box-sized clusters).
+OBJECT_MAX_FRACTION = 0.2
+# ... and only a well-observed overlap sets anything aside: with few visible structure points one object is most
+# of the evidence (two unrelated scenes of car-sized boxes: 232 points, one box 16 % of them; the real MulRan
+# keyframes, ~13k points each: 1000-1800).
+OBJECT_MIN_VISIBLE_POINTS = 500
 
 _NAN = float("nan")
 
@@ -69,6 +80,8 @@ class Evidence:
     visible_structure_points: int = 0
     visible_structure_overlap: float = _NAN
     free_space_violation: float = _NAN
+    free_space_violation_all: float = _NAN
+    object_clusters: int = 0
     coarse_inliers: int = 0
     coarse_inlier_ratio: float = _NAN
     fine_inliers: int = 0
@@ -103,6 +116,8 @@ class Alignment:
     visible_structure_points: int = 0
     visible_structure_overlap: float = _NAN
     free_space_violation: float = _NAN
+    free_space_violation_all: float = _NAN  # before the object-sized clusters are set aside
+    object_clusters: int = 0
 
 
 def _bins(xyz: np.ndarray, bin_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -167,14 +182,72 @@ def visibility(target: np.ndarray, warped: np.ndarray, gate: float,
     return visible, through
 
 
+@dataclass(frozen=True)
+class ObjectSize:
+    """The largest thing that may have moved between two scans: a cluster of free-space violations no larger
+    than this (a car, a van, a cyclist, a pedestrian) is set aside as an object that moved (``max_extent_m`` 0:
+    none is)."""
+
+    max_extent_m: float = 0.0  # horizontal extent (the larger side of its box in x-y) [m]
+    max_height_m: float = 0.0  # vertical extent [m]
+
+    @classmethod
+    def of(cls, config) -> "ObjectSize":
+        """``config.acceptance``'s object size."""
+        return cls(config.acceptance.object_max_extent_m, config.acceptance.object_max_height_m)
+
+
+def object_clusters(points: np.ndarray, violating: np.ndarray, link_m: float,
+                    size: ObjectSize) -> tuple[np.ndarray, int]:
+    """Which violations belong to object-sized objects of the source, and how many such objects.
+
+    An object is a connected component of the source's structure points (within ``link_m`` of each other), near
+    the violations; its size is measured over all its points, not only the violating ones, since the target may
+    have seen through only the lower part of a pole. Where the source saw a car that had left when the target
+    scanned, the car lies in space the target saw through: an object no wider and no taller than a vehicle. A
+    wrong pose puts walls, poles and trees there: long or tall objects, whose violations count; so do objects
+    with fewer than ``OBJECT_MIN_POINTS`` violations.
+
+    points: (N, 3) the source's structure points in the target frame; violating: (K,) indices into them.
+    Returns ((K,) bool: set aside, count of objects set aside)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    k = len(violating)
+    if not k or size.max_extent_m <= 0.0:
+        return np.zeros(k, bool), 0
+    reach = max(size.max_extent_m, size.max_height_m) + link_m
+    near_dist, _ = cKDTree(points[violating]).query(points, distance_upper_bound=reach)
+    near = np.flatnonzero(np.isfinite(near_dist))  # every violating point is near (distance 0)
+    sub = points[near]
+    pairs = cKDTree(sub).query_pairs(link_m, output_type="ndarray")
+    m = len(sub)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
+    n, labels = connected_components(graph, directed=False)
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, labels, sub)
+    np.maximum.at(hi, labels, sub)
+    span = hi - lo
+    small = (np.maximum(span[:, 0], span[:, 1]) <= size.max_extent_m) & (span[:, 2] <= size.max_height_m)
+    own = labels[np.searchsorted(near, violating)]  # each violation's object
+    small &= np.bincount(own, minlength=n) >= OBJECT_MIN_POINTS
+    return small[own], int(np.unique(own[small[own]]).size)
+
+
 def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np.ndarray,
-                       source_normals: np.ndarray | None, R: np.ndarray, workers: int = 1) -> Alignment:
+                       source_normals: np.ndarray | None, R: np.ndarray, workers: int = 1,
+                       objects: ObjectSize = ObjectSize()) -> Alignment:
     """Overlap figures of an alignment.
 
     tree: cKDTree of the (M, 3) target points (a scan in its sensor frame: :func:`visibility` reads the sensor at
     the origin); warped: (N, 3) source points already in the target frame; gate [m]; target_normals (M, 3);
     source_normals (N, 3) in the source frame (None: structure, normal and visibility figures NaN); R (3, 3) the
-    rotation of the alignment (turns source normals into the target frame).
+    rotation of the alignment (turns source normals into the target frame); objects: the size of what may have
+    moved (:func:`object_clusters`, linked at two gates): ``free_space_violation`` leaves such clusters out
+    (none when together they hold more than ``OBJECT_MAX_FRACTION`` of the visible structure points, or when
+    fewer than ``OBJECT_MIN_VISIBLE_POINTS`` are visible),
+    ``free_space_violation_all`` counts every violation.
     """
     n = len(warped)
     dist, nn = tree.query(warped, distance_upper_bound=gate, workers=workers)
@@ -182,7 +255,7 @@ def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np
     overlap = float(inside.mean()) if n else 0.0
     rmse = float(np.sqrt(np.mean(dist[inside] ** 2))) if inside.any() else _NAN
     structure_points, structure_overlap, agreement = 0, _NAN, _NAN
-    visible_points, visible_overlap, violation = 0, _NAN, _NAN
+    visible_points, visible_overlap, violation, violation_all, clusters = 0, _NAN, _NAN, _NAN, 0
     if source_normals is not None and n:
         rotated = np.asarray(source_normals) @ np.asarray(R).T
         structure = np.abs(rotated[:, 2]) < STRUCTURE_MAX_ABS_NZ
@@ -196,9 +269,15 @@ def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np
         visible_points = int(visible_structure.sum())
         if visible_points:
             visible_overlap = float(inside[visible_structure].mean())
-            violation = float(through[visible_structure].mean())
+            structure_idx = np.flatnonzero(structure)
+            violating = np.flatnonzero((through & visible_structure)[structure_idx])
+            moved, clusters = object_clusters(warped[structure_idx], violating, 2.0 * gate, objects)
+            if moved.sum() > OBJECT_MAX_FRACTION * visible_points or visible_points < OBJECT_MIN_VISIBLE_POINTS:
+                moved, clusters = np.zeros_like(moved), 0
+            violation_all = len(violating) / visible_points
+            violation = float(len(violating) - moved.sum()) / visible_points
     return Alignment(inside, nn, dist, overlap, rmse, structure_points, structure_overlap, agreement,
-                     visible_points, visible_overlap, violation)
+                     visible_points, visible_overlap, violation, violation_all, clusters)
 
 
 def transform_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:

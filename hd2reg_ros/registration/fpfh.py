@@ -18,7 +18,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from ..config import Config
-from .acceptance import Evidence, accept, alignment_evidence, transform_change
+from .acceptance import Evidence, ObjectSize, accept, alignment_evidence, transform_change
 from .degeneracy import degeneracy_reason, point_to_plane_information
 from .result import RegistrationResult
 
@@ -133,7 +133,7 @@ class FpfhRegistrar:
         warped = src @ T[:3, :3].T + T[:3, 3]
         normals = np.asarray(source.fine.normals) if source.fine.has_normals() else None
         geo = alignment_evidence(target.tree, warped, 2.0 * c.icp_voxel_size, np.asarray(target.fine.normals),
-                                 normals, T[:3, :3])
+                                 normals, T[:3, :3], objects=ObjectSize.of(self.config))
         deg, m = transform_change(start, T)
         return Evidence(backend=self.name, source_points=len(src), overlap=geo.overlap,
                         overlap_rmse=geo.overlap_rmse, structure_points=geo.structure_points,
@@ -141,6 +141,7 @@ class FpfhRegistrar:
                         visible_structure_points=geo.visible_structure_points,
                         visible_structure_overlap=geo.visible_structure_overlap,
                         free_space_violation=geo.free_space_violation,
+                        free_space_violation_all=geo.free_space_violation_all, object_clusters=geo.object_clusters,
                         coarse_inliers=len(coarse.correspondence_set), coarse_inlier_ratio=float(coarse.fitness),
                         fine_inliers=len(icp.correspondence_set), fine_inlier_ratio=float(icp.fitness),
                         coarse_final_deg=deg, coarse_final_m=m)

@@ -36,7 +36,7 @@ from ..config import Config
 from ..geometry.se3 import invert, rotation_angle_deg, transform_points
 from ..geometry.subsample import grid_subsample
 from ..model.packaged import resolve_checkpoint
-from .acceptance import Evidence, accept, alignment_evidence, transform_change
+from .acceptance import Evidence, ObjectSize, accept, alignment_evidence, transform_change
 from .degeneracy import degeneracy_reason, point_to_plane_information
 from .global_match import descriptor_matches, global_ransac, sample_by_score
 from .local_match import fine_alignment, local_cell_matches
@@ -482,7 +482,7 @@ class HD2RegRegistrar:
         warped = transform_points(T, source_surface.points)
         target_normals = target_surface.normals
         geo = alignment_evidence(tree, warped, self.overlap_gate, target_normals, source_surface.normals, T[:3, :3],
-                                 self.workers)
+                                 self.workers, ObjectSize.of(self.config))
         overlap, nn = geo.overlap_mask, geo.nn
         counts["overlap_points"] = int(overlap.sum())
         info = point_to_plane_information(warped[overlap], target_normals[nn[overlap]]) if overlap.sum() >= 6 \
@@ -492,6 +492,7 @@ class HD2RegRegistrar:
         evidence.visible_structure_points = geo.visible_structure_points
         evidence.visible_structure_overlap = geo.visible_structure_overlap
         evidence.free_space_violation = geo.free_space_violation
+        evidence.free_space_violation_all, evidence.object_clusters = geo.free_space_violation_all, geo.object_clusters
         evidence.normal_agreement = geo.normal_agreement
         if len(fine_pairs):
             gap = np.linalg.norm(transform_points(T, src[fine_pairs[:, 0]]) - tgt[fine_pairs[:, 1]], axis=1)

@@ -4,9 +4,11 @@ Thin over the core: the subscription callback only decodes, validates and enqueu
 tracker of ``odometry.strategy`` (``make_odometry``: ``tracked`` by default, whose keyframe checks run on a thread
 of their own, or ``every_frame``) and publishes; ``/diagnostics`` carries its path of the last frame
 (``last_path``, e.g. ``ok/track``) and counters (``odometry_*``: tracked frames, registrar calls, keyframe checks
-and disagreements). The ROS side spins a SingleThreadedExecutor (the MultiThreadedExecutor's latency is
-erratic on this stack, see docs). Every parameter is declared from the core schema (``hd2reg_ros.config``), named
-``group.key``, so the YAML in ``config/`` is the same file the CLI reads.
+and disagreements); after each odometry frame a status of its own, ``<node>: frame``, carries that frame's record
+(stamp_ns, status, path, reason, correction, ms, registrar_calls: the row ``hd2reg odometry`` writes to
+``frames.csv``, :mod:`hd2reg_ros.eval.frame_record`). The ROS side spins a SingleThreadedExecutor (the
+MultiThreadedExecutor's latency is erratic on this stack, see docs). Every parameter is declared from the core
+schema (``hd2reg_ros.config``), named ``group.key``, so the YAML in ``config/`` is the same file the CLI reads.
 
 Per-point times: the decoder reads a cloud's time field (``t``, ``time``, ``timestamp``, ``time_stamp``,
 ``offset_time``; :mod:`hd2reg_ros.data.pointcloud2` normalises it to ns relative to the header stamp) and the worker
@@ -97,8 +99,9 @@ from std_srvs.srv import Trigger
 
 from ..config import Config, bounds, describe, flatten
 from ..data.pointcloud2 import PointCloud2Error, decode_msg
+from ..eval.frame_record import step_fields
 from ..geometry.se3 import invert, pose_from_transform, transform_from_pose
-from ..odometry import LOST, OK, REJECTED, Odometry, OdometryStep, TrackedOdometry, make_odometry
+from ..odometry import BRIDGED, INIT, LOST, OK, REJECTED, Odometry, OdometryStep, TrackedOdometry, make_odometry
 from ..registration.factory import describe_checkpoint, make_registrar, registrar_config_problem
 from ..registration.preprocess import clean_cloud
 from .sync import ApproximateTimeSync
@@ -129,6 +132,9 @@ TRIM_EVERY = 10
 LATENCY_WINDOW = 50
 # Reject reasons are counted by kind; past this many kinds, new ones count as "other".
 MAX_REASON_KEYS = 32
+# Level of the per-frame status: a prediction or a refused frame warns, a lost trajectory is an error.
+FRAME_LEVELS = {INIT: DiagnosticStatus.OK, OK: DiagnosticStatus.OK, BRIDGED: DiagnosticStatus.WARN,
+                REJECTED: DiagnosticStatus.WARN, LOST: DiagnosticStatus.ERROR}
 _NUMBER = re.compile(r"(?<![A-Za-z_\d.])[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?")  # not in names
 
 
@@ -647,6 +653,7 @@ class RegisterNode(Node):
         self._last_path = f"{step.status}/{step.path}" if step.path else step.status
         if step.status == REJECTED:
             self._reject(step.reason)
+            self._publish_frame_status(step)
             return
         if step.status == LOST:
             self.last_error = f"odometry lost: {step.reason}"
@@ -654,6 +661,17 @@ class RegisterNode(Node):
         elif step.status != OK and step.reason:
             self.get_logger().warning(f"frame {step.status}: {step.reason}", throttle_duration_sec=1.0)
         self._publish(frame, step)
+        self._publish_frame_status(step)  # after the outputs, so it adds nothing to their latency
+
+    def _publish_frame_status(self, step: OdometryStep) -> None:
+        """Worker, after each odometry frame: its record as a status of its own on /diagnostics (the periodic
+        summary samples ``last_path`` only, and would miss a one-frame correction or reject reason)."""
+        status = DiagnosticStatus(level=FRAME_LEVELS.get(step.status, DiagnosticStatus.WARN),
+                                  name=f"{self.get_name()}: frame", hardware_id="hd2reg_ros", message=self._last_path,
+                                  values=[KeyValue(key=k, value=v) for k, v in step_fields(step).items()])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
 
     def _register_pair(self, source: _Frame, target: _Frame) -> None:
         pre = self.config.preprocess

@@ -276,3 +276,50 @@ def test_a_point_between_the_targets_rays_is_not_seen_through():
     visible, through = visibility(target, np.vstack([between, on_ray]), gate=0.6)
     assert visible.all()
     assert not through[0] and through[1]
+
+
+# --- moving objects: violations that form an object-sized cluster are set aside ---------------------------------
+
+def _box_surface(centre, size, step: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """The four vertical sides of a box (a car's body as a voxelised scan sees it): points and normals."""
+    cx, cy, cz = centre
+    lx, ly, lz = size
+    pts, nrm = [], []
+    for sign in (-1.0, 1.0):
+        y, z = np.meshgrid(np.arange(-ly / 2, ly / 2, step), np.arange(-lz / 2, lz / 2, step))
+        pts.append(np.column_stack([np.full(y.size, cx + sign * lx / 2), cy + y.ravel(), cz + z.ravel()]))
+        nrm.append(np.tile([sign, 0.0, 0.0], (y.size, 1)))
+        x, z = np.meshgrid(np.arange(-lx / 2, lx / 2, step), np.arange(-lz / 2, lz / 2, step))
+        pts.append(np.column_stack([cx + x.ravel(), np.full(x.size, cy + sign * ly / 2), cz + z.ravel()]))
+        nrm.append(np.tile([0.0, sign, 0.0], (x.size, 1)))
+    return np.vstack(pts), np.vstack(nrm)
+
+
+@pytest.mark.parametrize("size, set_aside", [((4.5, 1.8, 1.5), True),    # a car that drove off
+                                             ((0.6, 0.6, 1.8), True),    # a pedestrian
+                                             ((12.0, 0.3, 3.0), False),  # a wall put where the target saw through
+                                             ((0.6, 0.6, 6.0), False)])  # a pole seen through below 2 m: 6 m tall
+def test_a_moving_car_in_the_overlap_does_not_fail_the_free_space_test(size, set_aside):
+    # The target saw a wall 12 m ahead and nothing in front of it; the source, at the right pose, also saw an
+    # object 6 m ahead that had gone when the target scanned. A car-sized cluster is set aside as an object that
+    # moved; a wall or a pole in that space is not: that is how a wrong pose looks.
+    target = _wall_scan(12.0)
+    obj, obj_normals = _box_surface((6.0, 0.5, 0.0), size)
+    source = np.vstack([target, obj])
+    normals = np.vstack([np.tile([1.0, 0.0, 0.0], (len(target), 1)), obj_normals])
+    tree = cKDTree(target)
+    wall_normals = np.tile([1.0, 0.0, 0.0], (len(target), 1))
+    cfg = Config()
+    before = alignment_evidence(tree, source, 0.6, wall_normals, normals, np.eye(3))  # no object size: all count
+    assert before.free_space_violation > cfg.acceptance.hd2reg_max_free_space_violation
+    from hd2reg_ros.registration.acceptance import ObjectSize
+
+    geo = alignment_evidence(tree, source, 0.6, wall_normals, normals, np.eye(3), objects=ObjectSize.of(cfg))
+    assert geo.free_space_violation_all == pytest.approx(before.free_space_violation)
+    if set_aside:
+        assert geo.free_space_violation == 0.0 and geo.object_clusters == 1
+    else:
+        assert geo.free_space_violation == pytest.approx(before.free_space_violation) and geo.object_clusters == 0
+    evidence = good_evidence()
+    evidence.free_space_violation = geo.free_space_violation
+    assert (accept(evidence, cfg) == "") == set_aside

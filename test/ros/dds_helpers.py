@@ -70,7 +70,14 @@ def set_parameter(tester, client, name, value):
 
 
 def last_values(diags):
-    return {kv.key: kv.value for kv in diags[-1].status[0].values} if diags else {}
+    """Key-values of the last periodic summary (``<node>: registration``), skipping the per-frame statuses."""
+    summaries = [m for m in diags if m.status and m.status[0].name.endswith(": registration")]
+    return {kv.key: kv.value for kv in summaries[-1].status[0].values} if summaries else {}
+
+
+def frame_values(diags):
+    """Key-values of every per-frame status (``<node>: frame``), in arrival order."""
+    return [{kv.key: kv.value for kv in st.values} for m in diags for st in m.status if st.name.endswith(": frame")]
 
 
 def client_node(name: str, odoms: list, diags: list, topic: str = "points"):

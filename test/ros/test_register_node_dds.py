@@ -92,9 +92,7 @@ def test_bad_input_is_counted_and_reset_answers(ros_env):
         pub.publish(cloud_msg(scene, base + 500_000_000))
 
         def counters():
-            if not diags:
-                return {}
-            return {kv.key: kv.value for kv in diags[-1].status[0].values}
+            return last_values(diags)
         assert spin_until(tester, lambda: len(odoms) >= 4 and counters().get("resets") == "2", 30), str(counters())
         c = counters()
         tester.destroy_node()

@@ -21,7 +21,7 @@ from std_srvs.srv import Trigger  # noqa: E402
 
 from hd2reg_ros.geometry.se3 import invert, make_transform, transform_points  # noqa: E402
 from hd2reg_ros.ros import register_node as rn  # noqa: E402
-from dds_helpers import cloud_msg, last_values, spin_until, start_node, stop_node  # noqa: E402
+from dds_helpers import cloud_msg, frame_values, last_values, spin_until, start_node, stop_node  # noqa: E402
 
 from scene_helpers import structured_scene  # noqa: E402
 
@@ -67,6 +67,7 @@ def test_offline_is_lossless_over_dds_30_clouds_at_10_hz(ros_env):
         assert spin_until(tester, lambda: len(odoms) >= n, 90), f"{len(odoms)} of {n} answered"
         assert spin_until(tester, lambda: last_values(diags).get("processed") == str(n), 5)
         c = last_values(diags)
+        frames = frame_values(diags)
         tester.destroy_node()
     finally:
         rclpy.shutdown()
@@ -83,6 +84,9 @@ def test_offline_is_lossless_over_dds_30_clouds_at_10_hz(ros_env):
     assert float(c["latency_ms_max"]) >= float(c["latency_ms_mean"]) > 0, c
     assert c["stamp_latency_ms_mean"] == "n/a"  # 2023 stamps on a 2026 wall clock: not on the node's clock
     np.testing.assert_allclose(odoms[-1].pose.pose.position.x, 0.5 * (n - 1), atol=0.3)
+    # After each frame its record (frames.csv's fields): the tester may miss some while busy, not the last.
+    assert frames[-1]["stamp_ns"] == str(BASE_NS + (n - 1) * 100_000_000) and frames[-1]["status"] == "ok", frames[-1]
+    assert {"path", "reason", "correction", "ms", "registrar_calls"} <= set(frames[-1]) and float(frames[-1]["ms"]) > 0
 
 
 @pytest.fixture
@@ -126,14 +130,17 @@ def test_reset_and_diagnostics_answer_during_a_backlog(in_process):
         for i, xyz in enumerate(moving_clouds(n, seed=12)):
             pub.publish(cloud_msg(xyz, BASE_NS + i * 100_000_000))
         assert spin(lambda: int(last_values(diags).get("queue_depth", 0)) >= 8, 10), last_values(diags)
-        during = len(diags)
+        def summaries():  # the periodic ones, not the per-frame statuses
+            return sum(st.name.endswith(": registration") for m in diags for st in m.status)
+
+        during = summaries()
         t0 = time.monotonic()
         future = reset.call_async(Trigger.Request())
         assert spin(future.done, 2.0), "~/reset did not answer during the backlog"
         answer_s = time.monotonic() - t0
         backlog_at_answer = node._queue.qsize()
         assert future.result().success
-        assert spin(lambda: len(diags) >= during + 3, 2.0), "no /diagnostics during the backlog"
+        assert spin(lambda: summaries() >= during + 3, 2.0), "no /diagnostics during the backlog"
         assert int(last_values(diags)["queue_depth"]) > 0  # still working the backlog off
         assert spin(lambda: len(odoms) == n, 30), f"{len(odoms)} of {n}: {last_values(diags)}"
         assert spin(lambda: last_values(diags).get("processed") == str(n), 3)

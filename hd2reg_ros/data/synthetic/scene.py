@@ -17,12 +17,21 @@ Styles:
 
 Objects are merged per kind into a handful of meshes, keeping the ray caster's geometry count small; every
 triangle carries a reflectance in [0, 1] that the sensor model turns into intensity.
+
+Options (``build_scene``), each drawing from its own generator so that switching one on leaves every other choice
+of the scene as it was:
+- ``terrain='rough'``: metres of relief, cuttings, embankments and banked bends (:mod:`.terrain`) instead of the
+  gentle rolling ground (slopes <= 1.5 %); the same objects, placed on the new ground.
+- ``vegetation='dense'``: more vegetation added to the same scene: street trees in pits and planted strips along
+  the kerb (urban), front-yard shrubs and trees and more hedges (suburban), hedgerows, thickets and tree lines
+  (road), shrub beds and trees along the path (campus). Hedges get lumpy tops (jittered spheres along the ridge).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cache
+from typing import Protocol
 
 import numpy as np
 import open3d as o3d
@@ -31,6 +40,8 @@ from scipy.spatial import cKDTree
 from .trajectory import Polyline
 
 STYLES = ("urban", "suburban", "road", "campus")
+TERRAINS = ("gentle", "rough")
+VEGETATION = ("normal", "dense")
 
 # Per style: road half width (lanes + parking), sidewalk width and kerb height (the raised strip beside the road).
 _ROAD = {
@@ -80,6 +91,17 @@ class GroundModel:
         return (np.cos(xy @ self.wavevectors.T + self.phases) * self.amplitudes) @ self.wavevectors
 
 
+class Ground(Protocol):
+    """What a scene needs of its ground: :class:`GroundModel` or :class:`.terrain.RoadTerrain`."""
+
+    @property
+    def flat(self) -> bool: ...
+
+    def height(self, xy: np.ndarray) -> np.ndarray: ...
+
+    def gradient(self, xy: np.ndarray) -> np.ndarray: ...
+
+
 @dataclass(eq=False)
 class Scene:
     """A built scene. ``raycasting`` holds one geometry per mesh in ``meshes`` (geometry id = order).
@@ -92,11 +114,18 @@ class Scene:
     meshes: dict[str, o3d.t.geometry.TriangleMesh]
     reflectance: np.ndarray
     triangle_offsets: np.ndarray
-    ground: GroundModel
+    ground: Ground
     path_xy: np.ndarray
     style: str
     road_half_width: float
     counts: dict[str, int] = field(default_factory=dict)
+    sidewalk: float = 0.0
+    kerb_height: float = 0.0
+
+    @property
+    def edge(self) -> float:
+        """Lateral distance from the centreline where the roadside begins (road half width + sidewalk)."""
+        return self.road_half_width + self.sidewalk
 
     @property
     def flat_ground(self) -> bool:
@@ -109,7 +138,8 @@ class Scene:
         return int(len(self.reflectance))
 
     def ground_height(self, xy: np.ndarray) -> np.ndarray:
-        """(N, 2) world xy -> (N,) ground z (the heightfield mesh follows it to < 1 mm)."""
+        """(N, 2) world xy -> (N,) ground z (the heightfield mesh follows it to < 1 mm on gentle terrain; see
+        :mod:`.terrain` for rough)."""
         return self.ground.height(xy)
 
     def distance(self, points_world: np.ndarray) -> np.ndarray:
@@ -198,7 +228,7 @@ class _MeshBuilder:
 class _Layout:
     """The road and ground that objects are placed against."""
 
-    def __init__(self, path: Polyline, ground: GroundModel, style: str) -> None:
+    def __init__(self, path: Polyline, ground: Ground, style: str) -> None:
         self.path = path
         self.ground = ground
         road = _ROAD[style]
@@ -611,28 +641,122 @@ def _campus(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator) ->
 _PLACERS = {"urban": _urban, "suburban": _suburban, "road": _road, "campus": _campus}
 
 
+def _lumpy_hedge(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator, s0: float, s1: float,
+                 lateral: float, side: float, height: float, depth: float) -> None:
+    """Hedge from s0 to s1 at |lateral| (growing away from the road): a swept block plus jittered spheres along
+    its top and road-facing side, so it is not a clean prism."""
+    profile = np.array([[0.0, -0.2], [0.0, 0.85 * height], [depth, height], [depth, -0.2]])
+    _sweep(builder, "vegetation", layout, s0, s1, profile * [side, 1.0] + [lateral, 0.0], rng.uniform(0.25, 0.45),
+           caps=True, label="hedges")
+    for s in np.arange(s0 + rng.uniform(0.0, 1.0), s1, rng.uniform(1.2, 2.0)):
+        r = rng.uniform(0.3, 0.6)
+        xy, _ = layout.frame(s, lateral + side * rng.uniform(0.1, 0.6) * depth)
+        z = float(layout.ground.height(xy[None])[0]) + height * rng.uniform(0.7, 0.95)
+        builder.add_template("vegetation", "sphere", (r, r, r * rng.uniform(0.6, 1.0)), rng.uniform(0, 2 * np.pi),
+                             [xy[0], xy[1], z], rng.uniform(0.25, 0.5), jitter=0.25, rng=rng)
+
+
+def _dense_vegetation(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator, style: str) -> None:
+    """Vegetation on top of a style's own (module docstring), kept where each style has free ground: the
+    sidewalk's tree pits and kerb strip (urban), front yards (suburban, houses stand >= 5 m back), the open verge
+    (road) and the strip beside the path (campus)."""
+    length, edge, hw = layout.path.length, layout.edge, layout.half_width
+    for side in (-1.0, 1.0):
+        if style == "urban":
+            for s in np.arange(rng.uniform(0.0, 8.0), length, rng.uniform(6.0, 9.0)):
+                if rng.random() < 0.8:  # street tree in a pit, a bush at its foot now and then
+                    xy, _ = layout.frame(s + rng.uniform(-1.0, 1.0), side * (hw + layout.sidewalk - 1.2))
+                    _tree(builder, layout, rng, xy, lift=layout.kerb_height, size=rng.uniform(0.7, 1.1))
+                    if rng.random() < 0.4:
+                        _bush(builder, layout, rng, xy, lift=layout.kerb_height)
+            s = rng.uniform(0.0, 30.0)
+            while s < length:  # planted strips along the kerb
+                run = rng.uniform(5.0, 15.0)
+                _lumpy_hedge(builder, layout, rng, s, min(s + run, length), side * (hw + 0.25), side,
+                             rng.uniform(0.5, 0.9), 0.6)
+                s += run + rng.uniform(15.0, 50.0)
+        elif style == "suburban":
+            for s in np.arange(0.0, length, 3.0):
+                if rng.random() < 0.6:
+                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + rng.uniform(1.0, 4.5)))
+                    _bush(builder, layout, rng, xy)
+                if rng.random() < 0.3:
+                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + rng.uniform(1.5, 4.5)))
+                    _tree(builder, layout, rng, xy, size=rng.uniform(0.6, 1.1))
+            s = rng.uniform(0.0, 20.0)
+            while s < length:
+                run = rng.uniform(8.0, 30.0)
+                _lumpy_hedge(builder, layout, rng, s, min(s + run, length), side * (edge + 0.3), side,
+                             rng.uniform(1.0, 2.0), rng.uniform(0.6, 1.0))
+                s += run + rng.uniform(5.0, 25.0)
+        elif style == "road":
+            s = rng.uniform(0.0, 20.0)
+            while s < length:  # hedgerows with gaps
+                run = rng.uniform(20.0, 90.0)
+                _lumpy_hedge(builder, layout, rng, s, min(s + run, length), side * (edge + rng.uniform(1.5, 4.0)),
+                             side, rng.uniform(1.2, 2.5), rng.uniform(0.8, 1.5))
+                s += run + rng.uniform(5.0, 40.0)
+            for s in np.arange(0.0, length, 3.0):  # thickets and tree lines
+                if rng.random() < 0.6:
+                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + 1.0 + rng.exponential(4.0)))
+                    _bush(builder, layout, rng, xy)
+                if rng.random() < 0.45:
+                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + 3.0 + rng.exponential(6.0)))
+                    _tree(builder, layout, rng, xy, size=rng.uniform(0.8, 1.4))
+        else:  # campus
+            for s in np.arange(0.0, length, 3.0):
+                if rng.random() < 0.55:
+                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + rng.uniform(0.5, 2.0)))
+                    _bush(builder, layout, rng, xy)
+                if rng.random() < 0.25:
+                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + rng.uniform(1.0, 2.0)))
+                    _tree(builder, layout, rng, xy, size=rng.uniform(0.5, 0.9))
+
+
 def build_scene(rng: np.random.Generator, style: str, path_xy: np.ndarray, flat_ground: bool = False,
-                ground_extent_m: float = 90.0) -> Scene:
+                ground_extent_m: float = 90.0, terrain: str = "gentle", vegetation: str = "normal",
+                terrain_rng: np.random.Generator | None = None,
+                vegetation_rng: np.random.Generator | None = None) -> Scene:
     """Build a scene around a road.
 
     Args:
-        rng: the only source of randomness.
+        rng: the only source of randomness of the default scene.
         style: one of ``STYLES`` (module docstring).
         path_xy: (M, 2) road centreline, world frame.
         flat_ground: the plane z = 0 instead of rolling terrain (for judging global registration, where
             undulations would give local methods an unrealistic hold).
         ground_extent_m: the ground mesh covers points within this distance of the centreline.
+        terrain: ``'gentle'`` (rolling, <= 1.5 %) or ``'rough'`` (:mod:`.terrain`; needs ``terrain_rng``).
+        vegetation: ``'normal'`` (the style's own) or ``'dense'`` (more added; needs ``vegetation_rng``).
+        terrain_rng, vegetation_rng: the options' own streams; ``rng`` makes the same draws either way, so the
+            options change the relief or add vegetation and leave the rest of the scene as it was.
     """
     if style not in _PLACERS:
         raise ValueError(f"unknown style {style!r}; choose from {STYLES}")
+    if terrain not in TERRAINS or vegetation not in VEGETATION:
+        raise ValueError(f"terrain must be one of {TERRAINS} and vegetation one of {VEGETATION}, "
+                         f"got {terrain!r}, {vegetation!r}")
+    if terrain == "rough" and flat_ground:
+        raise ValueError("flat_ground and terrain='rough' exclude each other")
     path = Polyline(path_xy)
-    ground = GroundModel.random(rng, flat=flat_ground)
+    ground: Ground = GroundModel.random(rng, flat=flat_ground)
+    road = _ROAD[style]
+    if terrain == "rough":
+        from .terrain import RoadTerrain  # it builds on GroundModel above
+
+        if terrain_rng is None:
+            raise ValueError("terrain='rough' needs terrain_rng")
+        ground = RoadTerrain.random(terrain_rng, path.xy, inner=road["half_width"] + road["sidewalk"] + 1.0)
     layout = _Layout(path, ground, style)
     builder = _MeshBuilder()
     _ground(builder, layout, rng, ground_extent_m)
     _kerbs(builder, layout)
     _PLACERS[style](builder, layout, rng)
+    if vegetation == "dense":
+        if vegetation_rng is None:
+            raise ValueError("vegetation='dense' needs vegetation_rng")
+        _dense_vegetation(builder, layout, vegetation_rng, style)
     raycasting, meshes, reflectance, offsets = builder.build()
     return Scene(raycasting=raycasting, meshes=meshes, reflectance=reflectance, triangle_offsets=offsets,
                  ground=ground, path_xy=path.xy, style=style, road_half_width=layout.half_width,
-                 counts=dict(builder.counts))
+                 counts=dict(builder.counts), sidewalk=layout.sidewalk, kerb_height=layout.kerb_height)

@@ -10,6 +10,7 @@ from typing import Callable
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 HeightFn = Callable[[np.ndarray], np.ndarray]
@@ -51,6 +52,33 @@ class Polyline:
         h = self.heading(s)
         left = np.stack([-np.sin(h), np.cos(h)], axis=-1)
         return self.position(s) + np.asarray(lateral, dtype=np.float64)[..., None] * left
+
+    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) world xy -> arc length s (N,) of the nearest point on the curve and signed distance (N,) to it
+        (left positive), both float64.
+
+        The exact nearest point on the two segments beside the nearest vertex, so both are continuous in xy (a
+        heightfield built on them has no steps where the nearest vertex changes). Beyond the ends s is clamped.
+        """
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if getattr(self, "_tree", None) is None:
+            self._tree = cKDTree(self.xy)
+        j = self._tree.query(xy)[1]
+        best_d = np.full(len(xy), np.inf)
+        best_s = np.zeros(len(xy))
+        best_lat = np.zeros(len(xy))
+        for a in (np.maximum(j - 1, 0), np.minimum(j, len(self.xy) - 2)):  # segment a runs from vertex a to a + 1
+            p0, seg = self.xy[a], self.xy[a + 1] - self.xy[a]
+            length = np.linalg.norm(seg, axis=1)
+            u = np.clip(np.einsum("ij,ij->i", xy - p0, seg) / length**2, 0.0, 1.0)
+            rel = xy - (p0 + u[:, None] * seg)
+            d = np.linalg.norm(rel, axis=1)
+            cross = seg[:, 0] * (xy[:, 1] - p0[:, 1]) - seg[:, 1] * (xy[:, 0] - p0[:, 0])
+            better = d < best_d
+            best_d = np.where(better, d, best_d)
+            best_s = np.where(better, self.s[a] + u * length, best_s)
+            best_lat = np.where(better, np.where(cross >= 0.0, d, -d), best_lat)
+        return best_s, best_lat
 
 
 def road_centreline(rng: np.random.Generator, length_m: float, step_m: float = 0.5,
@@ -101,7 +129,8 @@ def vehicle_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generato
                        height_fn: HeightFn | None = None, gradient_fn: GradientFn | None = None,
                        rate_hz: float = 10.0, speed_range: tuple[float, float] = (5.0, 15.0),
                        sensor_height: float = 1.73, lane_offset: float = -1.75,
-                       end_margin_m: float = 40.0, tilt_noise_deg: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+                       end_margin_m: float = 40.0, tilt_noise_deg: float = 0.15,
+                       body_mount: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """LiDAR poses of a vehicle driving along the road at ``rate_hz``.
 
     Speed varies smoothly (monotone spline through a knot every 4 s, inside ``speed_range``); the vehicle
@@ -113,6 +142,9 @@ def vehicle_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generato
     Args:
         path_xy: (M, 2) road centreline, world frame.
         height_fn, gradient_fn: ground height / gradient; None means flat ground at z = 0.
+        body_mount: the sensor sits ``sensor_height`` along the vehicle's own z axis above the road contact point
+            (a roof mount: on a 9 % climb it sits 15 cm behind the contact point), not straight above it. Worth
+            it on rough terrain; off by default so gentle drives stay as they were.
     Returns:
         poses (N, 4, 4) float64 T_world_lidar, times_ns (N,) int64 starting at 0.
     """
@@ -148,10 +180,38 @@ def vehicle_trajectory(path_xy: np.ndarray, frames: int, rng: np.random.Generato
 
     poses = np.tile(np.eye(4), (frames, 1, 1))
     poses[:, :3, :3] = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()
-    poses[:, :2, 3] = xy
-    poses[:, 2, 3] = z + sensor_height
+    if body_mount:
+        poses[:, :3, 3] = np.column_stack([xy, z]) + sensor_height * poses[:, :3, 2]
+    else:
+        poses[:, :2, 3] = xy
+        poses[:, 2, 3] = z + sensor_height
     times_ns = np.round(np.arange(frames) * (1e9 / rate_hz)).astype(np.int64)
     return poses, times_ns
+
+
+def vibrate(poses: np.ndarray, times_ns: np.ndarray, rng: np.random.Generator, tilt_deg: float = 0.25,
+            bounce_m: float = 0.015) -> np.ndarray:
+    """Body vibration of a vehicle: the poses (N, 4, 4) T_world_lidar with a small fast roll, pitch and z jitter
+    applied in the body frame, ``T @ [R_x(roll) R_y(pitch) | (0, 0, dz)]``; returns new poses, the input intact.
+
+    Each channel is a sum of random-phase sinusoids of times_ns (N,): two suspension modes at 1-3 Hz and one
+    wheel-hop / engine term at 8-14 Hz (a fifth of the amplitude), so |roll|, |pitch| <= ``tilt_deg`` and |dz| <=
+    ``bounce_m``. At 10 Hz frames the fast term aliases into frame-to-frame jitter: that is the point, since a
+    tracker's constant-velocity prediction cannot follow it. The vibrated pose is the ground truth.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    t = np.asarray(times_ns, dtype=np.float64) * 1e-9
+
+    def channel(amplitude: float) -> np.ndarray:
+        slow = _smooth_noise(rng, t, 0.8 * amplitude, (1.0 / 3.0, 1.0), terms=2)
+        return slow + _smooth_noise(rng, t, 0.2 * amplitude, (1.0 / 14.0, 1.0 / 8.0), terms=1)
+
+    tilt = np.radians(tilt_deg)
+    roll, pitch, dz = channel(tilt), channel(tilt), channel(bounce_m)
+    jitter = np.tile(np.eye(4), (len(poses), 1, 1))
+    jitter[:, :3, :3] = Rotation.from_euler("XY", np.stack([roll, pitch], axis=1)).as_matrix()
+    jitter[:, 2, 3] = dz
+    return poses @ jitter
 
 
 def _along_path(path_xy: np.ndarray, frames: int, rate_hz: float, rng: np.random.Generator,
