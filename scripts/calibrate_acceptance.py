@@ -68,7 +68,12 @@ GEOMETRY = ("structure_overlap", "visible_structure_overlap", "free_space_violat
             "overlap_rmse")
 LIVOX_SENSORS = ("avia", "mid360")
 LIVOX_STYLES = ("campus", "urban", "suburban")
-KEEP_KINDS = ("kitti", "real", "turned")  # right results of these kinds must all be accepted
+KEEP_KINDS = ("kitti", "real", "turned", "traffic", "livox")  # right results of these kinds must all be accepted
+# The real keyframe sets (``--real-data``): consecutive MulRan keyframes (real Ouster scans of a road with traffic,
+# 2-15 m apart) and HKU Livox keyframes 12 apart (hand-held, 1-6 m, turned up to ~75 deg); ICP-confirmed pairs
+# only. The first half of each set calibrates (split "real"), the second half is reported only ("validation").
+KEYFRAME_SETS = (("mulran_riverside02_keyframes_0-139", "traffic", "mulran_os1_64", 1, 1),
+                 ("hku_mainbuilding_livox_keyframes_0-227", "livox", "hku_avia", 12, 3))
 
 
 def world_recipe(k: int, seed: int) -> tuple[str, str]:
@@ -211,6 +216,26 @@ def real_pairs(root: Path, preprocess):
         yield f"real/{name}", meta, clouds[src], clouds[tgt], T_gt
 
 
+def keyframe_pairs(root: Path, preprocess):
+    """Yield (key, meta, source, target, T_gt) of the real keyframe sets present (``KEYFRAME_SETS``)."""
+    from hd2reg_ros.data.keyframe_set import KeyframeSet
+
+    for folder, kind, name, gap, stride in KEYFRAME_SETS:
+        if not (root / folder / "Scans").is_dir():
+            continue
+        ks = KeyframeSet.open(root / folder)
+        for t in range(0, len(ks) - gap, stride):
+            s = t + gap
+            if not ks.confirmed(t, s):
+                continue
+            T_gt = ks.T_target_source(t, s)
+            split = "real" if s < len(ks) // 2 else "validation"
+            meta = dict(split=split, kind=kind, seed=None, sensor=name, style="real",
+                        distance_m=float(np.linalg.norm(T_gt[:3, 3])))
+            yield (f"{split}/{name}/{t}-{s}", meta, clean_cloud(ks.scan(s), preprocess).xyz,
+                   clean_cloud(ks.scan(t), preprocess).xyz, T_gt)
+
+
 # --- registration with cache ---------------------------------------------------------------------------------
 
 
@@ -311,7 +336,8 @@ def table(rows: list[dict], config: Config) -> list[dict]:
     rejected / right results; 'right' counts only results the backend's own checks let through."""
     out = []
     groups = (("calibration", "kitti"), ("calibration", "hard"), ("calibration", "cross"), ("calibration", "turned"),
-              ("real", "real"), ("real", "cross"), ("report", "kitti"), ("report", "hard"), ("report", "cross"),
+              ("real", "real"), ("real", "cross"), ("real", "traffic"), ("real", "livox"), ("validation", "traffic"),
+              ("validation", "livox"), ("report", "kitti"), ("report", "hard"), ("report", "cross"),
               ("report", "turned"))
     for backend in BACKENDS:
         for split, kind in groups:
@@ -502,6 +528,7 @@ def main() -> None:
         registrars = {b: make_registrar(off.with_overrides({"registration.backend": b})) for b in args.backends}
         if args.real_data is not None and args.real_data.is_dir():
             register_all(real_pairs(args.real_data, base.preprocess), registrars, cache, cache_path)
+            register_all(keyframe_pairs(args.real_data, base.preprocess), registrars, cache, cache_path)
         splits = [synthetic_pairs(seeds, name, args.frames, args.kitti_per_world, args.hard_per_world,
                                   args.cross_per_world, base.preprocess, args.max_pairs)
                   for name, seeds in (("calibration", CALIBRATION_SEEDS), ("report", REPORT_SEEDS))]

@@ -201,12 +201,13 @@ def object_clusters(points: np.ndarray, violating: np.ndarray, link_m: float,
                     size: ObjectSize) -> tuple[np.ndarray, int]:
     """Which violations belong to object-sized objects of the source, and how many such objects.
 
-    An object is a connected component of the source's structure points (within ``link_m`` of each other), near
-    the violations; its size is measured over all its points, not only the violating ones, since the target may
-    have seen through only the lower part of a pole. Where the source saw a car that had left when the target
-    scanned, the car lies in space the target saw through: an object no wider and no taller than a vehicle. A
-    wrong pose puts walls, poles and trees there: long or tall objects, whose violations count; so do objects
-    with fewer than ``OBJECT_MIN_POINTS`` violations.
+    The violations are clustered (points within ``link_m`` of each other); a cluster is an object that moved when
+    it has at least ``OBJECT_MIN_POINTS`` points, is no wider than ``size.max_extent_m`` and the source's structure
+    over its footprint, grown up and down from the cluster without a gap of more than ``link_m / 2`` (one gate: a
+    pole's points are a voxel apart, a car under a tree's canopy has a gap below it), is no taller than
+    ``size.max_height_m``: the target may have seen through only the lower part of a pole or a trunk. Where the source saw a car that had left when the target scanned, the car lies
+    in space the target saw through: an object no wider and no taller than a vehicle. A wrong pose puts walls,
+    poles and trees there: long or tall objects, whose violations count.
 
     points: (N, 3) the source's structure points in the target frame; violating: (K,) indices into them.
     Returns ((K,) bool: set aside, count of objects set aside)."""
@@ -214,25 +215,40 @@ def object_clusters(points: np.ndarray, violating: np.ndarray, link_m: float,
     from scipy.sparse.csgraph import connected_components
 
     k = len(violating)
+    moved = np.zeros(k, bool)
     if not k or size.max_extent_m <= 0.0:
-        return np.zeros(k, bool), 0
-    reach = max(size.max_extent_m, size.max_height_m) + link_m
-    near_dist, _ = cKDTree(points[violating]).query(points, distance_upper_bound=reach)
-    near = np.flatnonzero(np.isfinite(near_dist))  # every violating point is near (distance 0)
-    sub = points[near]
-    pairs = cKDTree(sub).query_pairs(link_m, output_type="ndarray")
-    m = len(sub)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
-    n, labels = connected_components(graph, directed=False)
-    lo = np.full((n, 3), np.inf)
-    hi = np.full((n, 3), -np.inf)
-    np.minimum.at(lo, labels, sub)
-    np.maximum.at(hi, labels, sub)
-    span = hi - lo
-    small = (np.maximum(span[:, 0], span[:, 1]) <= size.max_extent_m) & (span[:, 2] <= size.max_height_m)
-    own = labels[np.searchsorted(near, violating)]  # each violation's object
-    small &= np.bincount(own, minlength=n) >= OBJECT_MIN_POINTS
-    return small[own], int(np.unique(own[small[own]]).size)
+        return moved, 0
+    v = points[violating]
+    pairs = cKDTree(v).query_pairs(link_m, output_type="ndarray")
+    n, labels = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(k, k)),
+                                     directed=False)
+    count = 0
+    for c in np.flatnonzero(np.bincount(labels, minlength=n) >= OBJECT_MIN_POINTS):
+        member = labels == c
+        lo, hi = v[member, :2].min(axis=0), v[member, :2].max(axis=0)
+        if np.max(hi - lo) > size.max_extent_m:
+            continue
+        pad = 0.5 * link_m
+        over = np.all((points[:, :2] >= lo - pad) & (points[:, :2] <= hi + pad), axis=1)
+        bottom, top = _column(np.sort(points[over, 2]), v[member, 2].min(), v[member, 2].max(), pad)
+        if top - bottom <= size.max_height_m:
+            moved |= member
+            count += 1
+    return moved, count
+
+
+def _column(z: np.ndarray, bottom: float, top: float, link_m: float) -> tuple[float, float]:
+    """The contiguous vertical extent of an object: from [bottom, top], grown through the sorted heights ``z`` of
+    the structure over its footprint while no gap exceeds ``link_m``."""
+    for h in z[z > top]:
+        if h - top > link_m:
+            break
+        top = h
+    for h in z[z < bottom][::-1]:
+        if bottom - h > link_m:
+            break
+        bottom = h
+    return float(bottom), float(top)
 
 
 def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np.ndarray,

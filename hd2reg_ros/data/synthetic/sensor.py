@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # the scene (and open3d) only where a scan is cast: the CLI lists the presets without them
+    from .actors import Traffic
     from .scene import Scene
 
 
@@ -120,6 +121,29 @@ class SensorModel:
         is in the sensor frame at tau (module docstring). The firing times are whole nanoseconds then, so that the
         times stored with the scan are the exact ones the rays were cast at.
         """
+        xyz, intensity, times, _ = self._scan(scene, T_world_lidar, rng, twist, None, 0.0, 1)
+        return xyz, intensity, times
+
+    def scan_labelled(self, scene: Scene, T_world_lidar: np.ndarray, rng: np.random.Generator,
+                      traffic: Traffic | None, time_s: float, twist: np.ndarray | None = None,
+                      slices: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``scan_timed`` of the scene with moving actors in it, plus every point's actor instance id.
+
+        traffic: the actors (:class:`.actors.Traffic`), None for none; time_s: the sweep's start on the drive's
+        clock. Without a twist the actors stand where they are at ``time_s``; with one the sweep is cut into
+        ``slices`` by firing time and each slice's rays see the actors at its mid time (:mod:`.actors`). Each ray
+        keeps the nearer of its static and actor hits.
+
+        Returns:
+            xyz (N, 3) float64, intensity (N,) float32, times (N,) float64 as ``scan_timed``; instance (N,) int32:
+            0 for the static scene, k + 1 for ``traffic.actors[k]``. With no actor in reach, the first three are
+            exactly ``scan_timed``'s for the same generator state.
+        """
+        return self._scan(scene, T_world_lidar, rng, twist, traffic, float(time_s), int(slices))
+
+    def _scan(self, scene: Scene, T_world_lidar: np.ndarray, rng: np.random.Generator, twist: np.ndarray | None,
+              traffic: Traffic | None, time_s: float,
+              slices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         import open3d as o3d
 
         from ...geometry.twist import exp_rt
@@ -139,16 +163,37 @@ class SensorModel:
         rays[:, 3:] = dirs_world
         hits = scene.raycasting.cast_rays(o3d.core.Tensor(rays))
         t_hit = hits["t_hit"].numpy()
+        actor_hits = None
+        if traffic is not None:
+            if twist is None:  # one instant: the stamp
+                ray_slice, slice_times = np.zeros(len(rays), dtype=np.int64), np.array([time_s])
+            else:
+                ray_slice = np.minimum((times / self.period_s * slices).astype(np.int64), slices - 1)
+                slice_times = time_s + (np.arange(slices) + 0.5) * (self.period_s / slices)
+            actor_hits = traffic.cast(rays, ray_slice, slice_times, T[:3, 3], self.max_range)
+        if actor_hits is not None:
+            nearer = actor_hits.t_hit < t_hit
+            t_hit = np.where(nearer, actor_hits.t_hit, t_hit)
         idx = np.flatnonzero(t_hit <= self.max_range + 5.0 * self.range_noise_sigma)  # inf (no hit) fails too
         r = t_hit[idx].astype(np.float64) + rng.normal(0.0, self.range_noise_sigma, size=len(idx))
         keep = (r >= self.min_range) & (r <= self.max_range) & (rng.random(len(idx)) >= self.dropout)
         idx, r = idx[keep], r[keep]
 
-        normals = hits["primitive_normals"].numpy()[idx].astype(np.float64)
-        cos_incidence = np.abs(np.einsum("ij,ij->i", dirs_world[idx], normals))
-        reflectance = scene.reflectance_at(hits["geometry_ids"].numpy()[idx], hits["primitive_ids"].numpy()[idx])
+        normals = hits["primitive_normals"].numpy()[idx]
+        if actor_hits is None:
+            reflectance = scene.reflectance_at(hits["geometry_ids"].numpy()[idx], hits["primitive_ids"].numpy()[idx])
+            instance = np.zeros(len(idx), dtype=np.int32)
+        else:
+            on_actor = nearer[idx]
+            normals = np.where(on_actor[:, None], actor_hits.normals[idx], normals)
+            reflectance = actor_hits.reflectance[idx].copy()
+            static = idx[~on_actor]
+            reflectance[~on_actor] = scene.reflectance_at(hits["geometry_ids"].numpy()[static],
+                                                          hits["primitive_ids"].numpy()[static])
+            instance = actor_hits.instance[idx]
+        cos_incidence = np.abs(np.einsum("ij,ij->i", dirs_world[idx], normals.astype(np.float64)))
         intensity = reflectance * cos_incidence + rng.normal(0.0, self.intensity_noise_sigma, size=len(idx))
-        return dirs[idx] * r[:, None], np.clip(intensity, 0.0, 1.0).astype(np.float32), times[idx]
+        return dirs[idx] * r[:, None], np.clip(intensity, 0.0, 1.0).astype(np.float32), times[idx], instance
 
 
 PATTERNS = ("spinning", "rosette", "oscillating")
