@@ -158,7 +158,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     command = "hd2reg benchmark " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "hd2reg benchmark"
     path = run_benchmark(args.out, args.work, checkpoint=args.checkpoint, frames=args.frames,
                          max_pairs=args.max_pairs, progress=not args.quiet, command=command.strip(),
-                         pair_frames=args.pair_frames, real_data=args.real_data, hd2reg_only=args.hd2reg_only)
+                         pair_frames=args.pair_frames, real_data=args.real_data, hd2reg_only=args.hd2reg_only,
+                         dynamic_frames=args.dynamic_frames,
+                         parts=("static", "dynamic") if args.part == "all" else (args.part,))
     print(path.read_text())
     return 0
 
@@ -328,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="folder of real scans (velodyne_pair/, kitti00_frames0-1/) to add; default: none")
     bm.add_argument("--hd2reg-only", action="store_true",
                     help="HD2Reg rows only, to judge a --checkpoint (the peers' rows do not depend on the model)")
+    bm.add_argument("--part", choices=["all", "static", "dynamic"], default="all",
+                    help="static: the held-out static worlds and the real scans; dynamic: the traffic + "
+                         "rough-terrain worlds (HDL-64, VLP-32, VLP-16); all: both")
+    bm.add_argument("--dynamic-frames", type=int, default=200, help="frames per traffic + rough-terrain sequence")
     bm.add_argument("--quiet", action="store_true")
     bm.set_defaults(func=cmd_benchmark)
 

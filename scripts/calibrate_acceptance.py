@@ -394,6 +394,16 @@ def markdown(tab: list[dict], config: Config, rows: list[dict], chosen: dict, pn
               "rays, where a Livox pattern can miss a thin pole or trunk the source saw, and shipped 0.07 for "
               "HD2Reg and 0.05 for FPFH. The table below is computed with the shipped "
               "values.", "",
+              "**Objects that moved.** The free-space test sets aside violations that form an object-sized "
+              "cluster (`acceptance.object_max_extent_m` wide, `acceptance.object_max_height_m` tall over its "
+              "footprint, >= 8 points; none when such clusters hold more than 20 % of the visible structure or "
+              "fewer than 500 structure points are visible: `acceptance.object_clusters`): a car that drove off "
+              "between the scans is such a cluster, a wall or a pole put into seen-through space by a wrong pose "
+              "is not. The evidence keeps both figures (`free_space_violation`, `free_space_violation_all`). "
+              "`traffic` = consecutive real MulRan Riverside02 keyframes (Ouster OS1-64, urban road with traffic), "
+              "`livox` = real HKU main-building Livox Avia keyframes 12 apart (hand-held, turned up to ~75 deg), "
+              "ICP-confirmed pairs only; the first half of each set is in split `real` (calibration), the second "
+              "half in `validation` (reported, never tuned on).", "",
               "## False accepts / false rejects", "",
               "Seeds: calibration 960-967 (thresholds chosen here), report 970-977 (never tuned on); `real` = "
               "the shared real scans (joined the calibration). *own failures*: results the backend already "

@@ -37,6 +37,12 @@ from .peers import KissIcpOdometry, SmallGicpOdometry, run_frame_odometry, small
 HELD_OUT = ((990, "urban", False), (991, "suburban", True))  # odometry and pairs
 HELD_OUT_PAIRS = ((992, "urban", False), (993, "suburban", False), (994, "road", False),
                   (995, "urban", True))  # pairs only: more pairs make the RR figure finer than 1/17
+# A world that moves and is not flat (``hd2reg synth --traffic --terrain rough --vegetation dense --vibration``):
+# (seed, style, sensor), odometry (every frame, every 5th) and pairs, the default strategy beside the peers.
+HELD_OUT_DYNAMIC = ((996, "urban", "hdl64"), (997, "suburban", "vlp32"), (998, "road", "vlp16"))
+DYNAMIC_WORLD = dict(traffic=True, terrain="rough", vegetation="dense", vibration=True)
+DYNAMIC_FEEDS = ("every frame", "every 5th")
+ALL_DYNAMIC_PAIRS = "all traffic+relief pairs"
 OURS, OURS_REFINED = "HD2Reg (paper: SVD)", "HD2Reg + GICP (default)"
 HD2REG_METHODS = (OURS, OURS_REFINED)  # the rows that depend on the model (--hd2reg-only)
 FPFH = "FPFH+RANSAC+ICP"
@@ -109,6 +115,11 @@ class BenchmarkTables:
                  f"({self.pair_frames} frames each) pairs only. Drift is the KITTI devkit's translational error "
                  "(segments as listed: 100-800 m, or 10-80 m when a sequence is shorter than 100 m), in the "
                  "camera-0 convention like KITTI. Times are per frame / per pair on this machine.", "",
+                 "Traffic + relief (seeds 996-998, `hd2reg synth --traffic --terrain rough --vegetation dense "
+                 "--vibration`; HDL-64, VLP-32 and VLP-16): moving cars both ways, a lead car, crossing traffic, "
+                 "pedestrians and cyclists, terrain with metres of relief, dense vegetation and body vibration; "
+                 "the default configuration (`tracked`) beside KISS-ICP and small_gicp on every frame and every "
+                 "5th, and the pairs of every method.", "",
                  f"{OURS}: the paper's pipeline, global RANSAC on F^H keypoints then local F^L matching and a "
                  f"weighted SVD. {OURS_REFINED}: the same plus small_gicp GICP from that result "
                  "(`hd2reg.refine: gicp`, the configuration default).", "",
@@ -161,8 +172,10 @@ class Benchmark:
     """Runs every method on the held-out data into :class:`BenchmarkTables`."""
 
     def __init__(self, work: Path, checkpoint: str | None, frames: int, max_pairs: int, progress: bool,
-                 pair_frames: int = 200, real_data: str | Path | None = None, hd2reg_only: bool = False):
+                 pair_frames: int = 200, real_data: str | Path | None = None, hd2reg_only: bool = False,
+                 dynamic_frames: int = 200):
         self.work, self.frames, self.max_pairs, self.progress = Path(work), frames, max_pairs, progress
+        self.dynamic_frames = dynamic_frames
         self.real_data = Path(real_data) if real_data else None
         self.tables = BenchmarkTables(pair_frames=pair_frames)
         base = Config()
@@ -186,7 +199,7 @@ class Benchmark:
         self.hd2reg_only = hd2reg_only
         if hd2reg_only:
             self.odometry_methods = [(n, s) for n, s in self.odometry_methods if n in HD2REG_METHODS]
-        self._pair_results: dict[str, list] = {}  # method -> PairRows over every sequence, for the total row
+        self._pair_results: dict[tuple[str, str], list] = {}  # (total row, method) -> PairRows, for the totals
 
     @property
     def pair_frames(self) -> int:
@@ -197,17 +210,28 @@ class Benchmark:
         ones."""
         recipes, frames, first = (HELD_OUT_PAIRS, self.pair_frames, len(HELD_OUT)) if pairs_only else \
             (HELD_OUT, self.frames, 0)
-        out = []
-        for k, (seed, style, flat) in enumerate(recipes, start=first):
-            seq = self.work / "kitti" / "sequences" / f"{k:02d}"
-            if not (seq / "times.txt").exists() or len(list((seq / "velodyne").glob("*.bin"))) != frames:
-                generate_sequence(self.work / "kitti", frames=frames, seed=seed, sequence=f"{k:02d}",
-                                  sensor="hdl64", style=style, flat_ground=flat, progress=self.progress)
-            out.append((f"seed {seed} {style}{' flat' if flat else ''}", seq, seed))
-        return out
+        return [(f"seed {seed} {style}{' flat' if flat else ''}",
+                 self._sequence(k, frames, seed=seed, sensor="hdl64", style=style, flat_ground=flat), seed)
+                for k, (seed, style, flat) in enumerate(recipes, start=first)]
 
-    def odometry(self, label: str, seq_dir: Path, seed: int, feeds: tuple[str, ...] = ODOMETRY_FEEDS) -> None:
-        """Every odometry method on every feed of one sequence, one row each."""
+    def dynamic_sequences(self) -> list[tuple[str, Path, int]]:
+        """The traffic + rough-terrain sequences (``HELD_OUT_DYNAMIC``), ``dynamic_frames`` each."""
+        first = len(HELD_OUT) + len(HELD_OUT_PAIRS)
+        return [(f"seed {seed} {style} {sensor} traffic+relief",
+                 self._sequence(k, self.dynamic_frames, seed=seed, sensor=sensor, style=style, **DYNAMIC_WORLD),
+                 seed)
+                for k, (seed, style, sensor) in enumerate(HELD_OUT_DYNAMIC, start=first)]
+
+    def _sequence(self, k: int, frames: int, **world) -> Path:
+        seq = self.work / "kitti" / "sequences" / f"{k:02d}"
+        if not (seq / "times.txt").exists() or len(list((seq / "velodyne").glob("*.bin"))) != frames:
+            generate_sequence(self.work / "kitti", frames=frames, sequence=f"{k:02d}", progress=self.progress,
+                              **world)
+        return seq
+
+    def odometry(self, label: str, seq_dir: Path, seed: int, feeds: tuple[str, ...] = ODOMETRY_FEEDS,
+                 methods: list[tuple[str, str]] | None = None) -> None:
+        """Every odometry method (or ``methods``) on every feed of one sequence, one row each."""
         seq = KittiSequence(seq_dir)
         for feed, idx in feed_indices(len(seq), seed).items():
             if feed not in feeds:
@@ -217,7 +241,7 @@ class Benchmark:
                 for i in idx:
                     yield int(seq.times_ns[i]), seq.scan(i)[0]
 
-            for name, strategy in self.odometry_methods:
+            for name, strategy in methods or self.odometry_methods:
                 slug = "".join(ch if ch.isalnum() else "_" for ch in f"{name} {strategy}".lower()).strip("_")
                 out = self.work / "odometry" / seq_dir.name / feed.replace(" ", "_").replace("+", "") / slug
                 if strategy:
@@ -250,18 +274,20 @@ class Benchmark:
             functions["small_gicp (from identity)"] = lambda s, t: (small_gicp_pair(s, t), True, "")
         return functions
 
-    def pairs(self, label: str, seq_dir: Path) -> None:
+    def pairs(self, label: str, seq_dir: Path, total: str = "") -> None:
+        """Every pair method on one sequence's KITTI-protocol pairs; ``total``: the total row they count in
+        (default ``ALL_PAIRS``)."""
         seq = KittiSequence(seq_dir)
         clouds, pairs = kitti_protocol_pairs(seq, self.max_pairs)
         for name, fn in self.pair_functions().items():
             rows, m = run_pair_protocol(fn, clouds, seq.poses_lidar, pairs, progress=self.progress)
             self.tables.pair_rows.append({"sequence": label, "method": name, **m})
-            self._pair_results.setdefault(name, []).extend(rows)
+            self._pair_results.setdefault((total or ALL_PAIRS, name), []).extend(rows)
 
     def pair_totals(self) -> None:
         """One row per method over the pairs of every held-out sequence."""
-        for name, rows in self._pair_results.items():
-            self.tables.pair_rows.append({"sequence": ALL_PAIRS, "method": name, **summarise_pairs(rows)})
+        for (total, name), rows in self._pair_results.items():
+            self.tables.pair_rows.append({"sequence": total, "method": name, **summarise_pairs(rows)})
 
     def real(self) -> None:
         cases = []
@@ -316,15 +342,26 @@ def render(results_json: str | Path, out_md: str | Path, command: str) -> Path:
 def run_benchmark(out_md: str | Path, work: str | Path, checkpoint: str | None = None, frames: int = 100,
                   max_pairs: int = 0, feeds: tuple[str, ...] = ODOMETRY_FEEDS, progress: bool = True,
                   command: str = "hd2reg benchmark", pair_frames: int = 200,
-                  real_data: str | Path | None = None, hd2reg_only: bool = False) -> Path:
-    bench = Benchmark(Path(work), checkpoint, frames, max_pairs, progress, pair_frames, real_data, hd2reg_only)
-    for label, seq, seed in bench.sequences():
-        bench.odometry(label, seq, seed, feeds)
-        bench.pairs(label, seq)
-    for label, seq, _ in bench.sequences(pairs_only=True):
-        bench.pairs(label, seq)
+                  real_data: str | Path | None = None, hd2reg_only: bool = False, dynamic_frames: int = 200,
+                  parts: tuple[str, ...] = ("static", "dynamic")) -> Path:
+    """``parts``: ``static`` (today's held-out worlds and the real scans), ``dynamic`` (traffic + relief: the
+    default strategy beside the peers on every frame and every 5th, and the pairs)."""
+    bench = Benchmark(Path(work), checkpoint, frames, max_pairs, progress, pair_frames, real_data, hd2reg_only,
+                      dynamic_frames)
+    if "static" in parts:
+        for label, seq, seed in bench.sequences():
+            bench.odometry(label, seq, seed, feeds)
+            bench.pairs(label, seq)
+        for label, seq, _ in bench.sequences(pairs_only=True):
+            bench.pairs(label, seq)
+    if "dynamic" in parts:
+        methods = [(n, s) for n, s in bench.odometry_methods if (n, s) == (OURS_REFINED, "tracked") or not s]
+        for label, seq, seed in bench.dynamic_sequences():
+            bench.odometry(label, seq, seed, DYNAMIC_FEEDS, methods)
+            bench.pairs(label, seq, total=ALL_DYNAMIC_PAIRS)
     bench.pair_totals()
-    bench.real()
+    if "static" in parts:
+        bench.real()
     out_md = Path(out_md)
     out_md.parent.mkdir(parents=True, exist_ok=True)
     bench.tables.to_json(Path(work) / "benchmark.json")

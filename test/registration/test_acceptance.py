@@ -323,3 +323,21 @@ def test_a_moving_car_in_the_overlap_does_not_fail_the_free_space_test(size, set
     evidence = good_evidence()
     evidence.free_space_violation = geo.free_space_violation
     assert (accept(evidence, cfg) == "") == set_aside
+
+
+@pytest.mark.parametrize("target", [2, 4, 102])
+def test_real_ouster_pairs_with_traffic_are_accepted(real_data, target):
+    # Consecutive MulRan Riverside02 keyframes (a real Ouster OS1-64 on a road with traffic), right poses that the
+    # free-space test refused while it counted the vehicles that had moved between the scans (0.08-0.15 of the visible
+    # structure); their violations form vehicle-sized clusters and are set aside.
+    from hd2reg_ros.data.keyframe_set import KeyframeSet
+
+    d = real_data / "mulran_riverside02_keyframes_0-139"
+    if not (d / "Scans").is_dir():
+        pytest.skip("MulRan keyframes absent")
+    ks = KeyframeSet.open(d)
+    registrar = HD2RegRegistrar(Config())
+    result = registrar.register(ks.scan(target + 1), ks.scan(target))
+    assert result.success, result.reason
+    assert result.evidence["free_space_violation_all"] > 0.03 and result.evidence["object_clusters"] >= 1
+    assert rte_m(result.T_target_source, ks.T_target_source(target, target + 1)) < 0.2
