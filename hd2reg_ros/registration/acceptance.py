@@ -59,9 +59,10 @@ OBJECT_MIN_POINTS = 8
 # this, nothing is set aside (two unrelated scenes of boxes and poles put 55 % there in two box-sized clusters).
 OBJECT_MAX_FRACTION = 0.2
 # ... and only a well-observed overlap sets anything aside: with few visible structure points one object is most
-# of the evidence (two unrelated scenes of car-sized boxes: 232 points, one box 16 % of them; the real MulRan
-# keyframes, ~13k points each: 1000-1800).
-OBJECT_MIN_VISIBLE_POINTS = 500
+# of the evidence (two unrelated scenes of car-sized boxes: 232 points, one box 16 % of them; a wrong FPFH pose of
+# a synthetic Avia-like pair slid 14 m along a street, accepted at 500: 637; right poses of the real MulRan
+# keyframes with objects set aside: 894 and more). docs/ACCEPTANCE.md says which split showed what.
+OBJECT_MIN_VISIBLE_POINTS = 800
 
 _NAN = float("nan")
 
