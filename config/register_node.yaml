@@ -72,6 +72,8 @@ register_node:
       fpfh_max_coarse_final_deg: 0.0
       fpfh_max_coarse_final_m: 0.0
       with_prior_max_free_space_violation: 0.03
+      object_max_extent_m: 8.0        # free-space violations of an object this wide that moved are set aside
+      object_max_height_m: 3.5
     odometry:
       strategy: tracked
       step: 1
@@ -84,6 +86,8 @@ register_node:
       keyframe_distance_m: 20.0
       keyframe_rotation_deg: 30.0
       keyframe_interval_sec: 5.0
+      keyframe_correction_max_pct: 3.0        # a keyframe check corrects a plausible drift only, by evidence
+      keyframe_correction_max_deg_per_m: 0.05
       keyframe_check: async
       max_speed_mps: 50.0
       max_angular_rate_dps: 90.0

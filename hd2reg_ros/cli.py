@@ -17,10 +17,14 @@ from .data.json_strict import dumps_strict
 def cmd_synth(args: argparse.Namespace) -> int:
     from .data.synthetic.world import generate_sequence
 
+    # --dynamic turns every world option on; the single flags pick them one by one.
     seq_dir = generate_sequence(args.out, frames=args.frames, seed=args.seed, sequence=args.sequence,
                                 sensor=args.sensor, style=args.style, flat_ground=args.flat_ground,
                                 progress=not args.quiet, motion_distortion=args.motion_distortion,
-                                speed=args.speed, motion=args.motion)
+                                speed=args.speed, motion=args.motion, traffic=args.traffic or args.dynamic,
+                                terrain="rough" if args.dynamic else args.terrain,
+                                vegetation="dense" if args.dynamic else args.vegetation,
+                                vibration=args.vibration or args.dynamic)
     print(seq_dir)
     return 0
 
@@ -267,6 +271,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--motion", choices=["vehicle", "handheld"], default="vehicle",
                    help="a drive, or a walk with the sensor in hand (looking around in fast turns of up to 60 deg, "
                         "swaying by up to 8 deg)")
+    s.add_argument("--traffic", action="store_true",
+                   help="moving cars (a lead car in the ego lane, oncoming, crossing at junctions), pedestrians and "
+                        "cyclists; per-point labels in labels/%%06d.label (uint32: low 16 bits 0 static / 1 moving, "
+                        "high 16 bits the actor's instance id)")
+    s.add_argument("--terrain", choices=["gentle", "rough"], default="gentle",
+                   help="rough: metres of relief, ramps up to 9 %%, cuttings, embankments, banked bends")
+    s.add_argument("--vegetation", choices=["normal", "dense"], default="normal",
+                   help="dense: more trees, bushes and hedges along the road")
+    s.add_argument("--vibration", action="store_true",
+                   help="body vibration of the vehicle (fast +-0.25 deg roll/pitch, +-1.5 cm bounce) in the GT poses")
+    s.add_argument("--dynamic", action="store_true",
+                   help="all of --traffic --terrain rough --vegetation dense --vibration")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_synth)
 

@@ -65,6 +65,22 @@ def _vs(registrar: Fit, tracking: Fit) -> str:
             f"{tracking.rmse_m:.3f} m")
 
 
+@dataclass(frozen=True)
+class CorrectionLimits:
+    """The plausible tracking drift between two keyframes: ``base_m`` / ``base_deg`` (three results' noise)
+    plus ``pct`` % of their distance and ``deg_per_m`` per metre."""
+
+    base_m: float
+    base_deg: float
+    pct: float
+    deg_per_m: float
+
+    @classmethod
+    def of(cls, config: OdometryConfig) -> "CorrectionLimits":
+        return cls(3.0 * config.base_translation_m, 3.0 * config.base_rotation_deg,
+                   config.keyframe_correction_max_pct, config.keyframe_correction_max_deg_per_m)
+
+
 @dataclass
 class Decision:
     apply: bool
@@ -84,7 +100,7 @@ def fit(tree: cKDTree, new_points: np.ndarray, T_old_new: np.ndarray) -> Fit:
 
 
 def judge_correction(old_xyz: np.ndarray, new_xyz: np.ndarray, registrar: np.ndarray, tracked: np.ndarray,
-                     config: OdometryConfig) -> Decision:
+                     limits: CorrectionLimits) -> Decision:
     """Apply the registrar's keyframe motion or keep the tracked one (module docstring).
 
     old_xyz, new_xyz: (N, 3) cleaned keyframe points, each in its own sensor frame; registrar, tracked: (4, 4)
@@ -92,8 +108,8 @@ def judge_correction(old_xyz: np.ndarray, new_xyz: np.ndarray, registrar: np.nda
     """
     dev_m, dev_deg = deviation(registrar, tracked)
     distance = float(np.linalg.norm(tracked[:3, 3]))
-    max_m = 3.0 * config.base_translation_m + 0.01 * config.keyframe_correction_max_pct * distance
-    max_deg = 3.0 * config.base_rotation_deg + config.keyframe_correction_max_deg_per_m * distance
+    max_m = limits.base_m + 0.01 * limits.pct * distance
+    max_deg = limits.base_deg + limits.deg_per_m * distance
     size = f"{dev_m:.2f} m / {dev_deg:.2f} deg"
     old = grid_subsample(np.asarray(old_xyz, dtype=np.float64), SCORE_VOXEL_M)
     new = grid_subsample(np.asarray(new_xyz, dtype=np.float64), SCORE_VOXEL_M)

@@ -58,7 +58,7 @@ from ..registration.preprocess import CleanedCloud
 from ..registration.result import RegistrationResult
 from . import gate
 from .deskew import Deskew
-from .keyframe_evidence import judge_correction
+from .keyframe_evidence import CorrectionLimits, judge_correction
 from .local_map import LocalMap, first_motion
 from .motion_model import MotionModel, deviation
 from .odometry import BRIDGED, INIT, LOST, OK, FrameTracker, OdometryStep, PreparedRegistrar
@@ -117,6 +117,7 @@ class TrackedOdometry(FrameTracker):
         self._note = ""  # what a finished keyframe check did, told in the next step's reason
         self._correction = ""  # a correction it applied, told in the next published step's ``correction``
         self._rng = np.random.default_rng(self.config.registration.seed)
+        self._limits = CorrectionLimits.of(self.config.odometry)
         self.counters = {"frames": 0, "tracked": 0, "tracking_rejected": 0, "registrar_calls": 0, "keyframes": 0,
                          "keyframe_checks": 0, "keyframe_disagreements": 0, "keyframe_check_failures": 0,
                          "keyframe_corrections": 0, "keyframe_corrections_refused": 0,
@@ -474,7 +475,7 @@ class TrackedOdometry(FrameTracker):
             return
         c = self.config.odometry
         tracked = invert(old.T_world) @ new.T_world
-        decision = judge_correction(old.xyz, new.xyz, result.T_target_source, tracked, c)
+        decision = judge_correction(old.xyz, new.xyz, result.T_target_source, tracked, self._limits)
         if decision.dev_m > 3.0 * c.base_translation_m or decision.dev_deg > 3.0 * c.base_rotation_deg:
             self.counters["keyframe_disagreements"] += 1
         if not decision.apply:

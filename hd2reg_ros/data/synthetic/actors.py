@@ -16,13 +16,16 @@ Who is where (:func:`build_traffic`, drawn for one drive, because a lead car and
 - a lead car in the ego lane 12-25 m ahead at the ego's speed (the gap breathing by up to 3 m), and with
   probability 1/2 a follower 10-20 m behind (vehicle drives on roads; not in ``'campus'``, not for a walker);
 - oncoming cars and vans in the other lane, a platoon at a common 8-14 m/s, each surging by up to 1.5 m;
-- crossing cars at junction-like spots: where a corridor across the road is clear of static structure for at
-  least 3 m beyond both sidewalks (a gap between buildings, a field entrance), timed to cross before or after
-  the ego passes; crossing pedestrians at crosswalks;
+- crossing cars at the scene's junctions (``Scene.junctions``, cross streets cleared of objects; in a scene
+  without any, at spots where a corridor across the road happens to be clear for >= 3 m beyond both sidewalks),
+  timed to cross before or after the ego passes; crossing pedestrians at crosswalks (at the junctions);
 - pedestrians and cyclists on the sidewalks (on the verge and the shoulder of a country road, on and beside a
   campus path), both directions, 0.9-1.7 m/s and 3-6 m/s.
 No actor overlaps the ego or another actor at any time of the drive (oriented footprints, tested every 50 ms),
-and walkers, cyclists and crossing traffic keep clear of the static scene; candidates that fail are dropped.
+and walkers, cyclists and crossing traffic keep clear of the static scene (probes at their legs, body and head).
+A candidate tries a few alternatives (other lateral offsets, other crossing times); a walker or cyclist whose
+way is blocked by street furniture further on keeps its longest clear stretch of time (>= 4 s, 3 s), appearing
+and vanishing at its ends as if through a doorway; a candidate with no acceptable alternative is dropped.
 
 Ray casting (:meth:`Traffic.cast`). The static scene keeps its own RaycastingScene; the actors near the sensor
 are placed at a time and put in a small second one, and each ray takes the nearer of its two hits. Without
@@ -59,6 +62,13 @@ LANE_OFFSET = 1.75
 
 _GRID_S = 0.05  # time step of the overlap checks
 _MARGIN = 0.25  # metres kept between any two footprints
+# Static clearance probes, (metres forward of the centre, height above the feet, metres kept from the static scene),
+# each kept less than its height so the ground itself passes: legs, torso and head of a walker (benches are 0.5 m,
+# bins 1 m tall, tree crowns hang down to ~1.3 m), the wheels and rider of a cyclist, a car's body above a kerb.
+_WALKER_PROBES = ((0.0, 0.4, 0.25), (0.0, 1.2, 0.3), (0.0, 1.75, 0.2))
+_CYCLIST_PROBES = tuple((x, h, c) for x in (-0.6, 0.0, 0.6) for h, c in ((0.45, 0.3), (1.2, 0.35))) \
+    + ((0.0, 1.75, 0.2),)
+_CAR_PROBES = ((-1.2, 1.4, 1.15), (0.0, 1.4, 1.15), (1.2, 1.4, 1.15))
 
 
 @dataclass(frozen=True)
@@ -79,19 +89,19 @@ class Motion:
     knots_s: tuple[float, ...] = ()
 
     @cached_property
-    def _spline(self) -> PchipInterpolator:
-        return PchipInterpolator(np.asarray(self.knots_t), np.asarray(self.knots_s), extrapolate=False)
+    def _spline(self) -> tuple[PchipInterpolator, np.ndarray]:
+        """The pchip and its speed at the first and the last knot."""
+        spline = PchipInterpolator(np.asarray(self.knots_t), np.asarray(self.knots_s), extrapolate=False)
+        return spline, spline.derivative()(np.array([self.knots_t[0], self.knots_t[-1]]))
 
     def at(self, t: np.ndarray) -> np.ndarray:
         """(N,) times -> (N,) float64 arc lengths."""
         t = np.asarray(t, dtype=np.float64)
         if not self.knots_t:
             return self.s0 + self.v * t + self.a * np.sin(self.w * t + self.phi)
-        kt, ks = self.knots_t, self.knots_s
-        t_end = np.clip(t, kt[0], kt[-1])
-        spline = self._spline
-        rate = spline.derivative()(np.array([kt[0], kt[-1]]))
-        s = spline(t_end)
+        kt = self.knots_t
+        spline, rate = self._spline
+        s = spline(np.clip(t, kt[0], kt[-1]))
         return s + np.where(t > kt[-1], (t - kt[-1]) * rate[1], 0.0) + np.where(t < kt[0], (t - kt[0]) * rate[0], 0.0)
 
     @property
@@ -110,7 +120,8 @@ class Actor:
     reflectance: of its body (its mesh derives the parts' from it); motion: s(t) on its path; lateral: the path's
     offset from the road centreline (left positive) when ``segment`` is None, else unused; segment: a straight
     path (x0, y0, x1, y1) in world xy, s measured from its start; lift: height of its feet or wheels above the
-    ground (a raised sidewalk's kerb height).
+    ground (a raised sidewalk's kerb height); window: (t0, t1) drive times outside which the actor does not exist
+    (a walker who steps out of a doorway and into another, where the sidewalk is blocked beyond), None: always.
     """
 
     kind: str
@@ -122,6 +133,7 @@ class Actor:
     lateral: float = 0.0
     segment: tuple[float, float, float, float] | None = None
     lift: float = 0.0
+    window: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ACTOR_KINDS:
@@ -172,6 +184,8 @@ class Traffic:
         self._seg_length = np.linalg.norm(direction, axis=1)
         self._seg_dir = direction / np.maximum(self._seg_length, 1e-9)[:, None]
         self._extent = np.where(self._on_road, self.road.length, self._seg_length)
+        self._window = np.array([a.window if a.window is not None else (-np.inf, np.inf) for a in self.actors]
+                                ).reshape(K, 2)
         self._backwards = np.array([a.motion.backwards for a in self.actors], dtype=bool)
         self._vehicle = np.array([a.kind in VEHICLES for a in self.actors], dtype=bool)
         self._lift = np.array([a.lift for a in self.actors])
@@ -194,44 +208,50 @@ class Traffic:
 
     # ------------------------------------------------------------------------------------------ poses
 
-    def planar(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Footprints at (S,) times: xy (S, K, 2) world, yaw (S, K) of the body x axis, active (S, K) bool."""
+    def planar(self, times: np.ndarray, subset: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Footprints at (S,) times: xy (S, K, 2) world, yaw (S, K) of the body x axis, active (S, K) bool; of the
+        actors ``subset`` (K,) int indices only, when given."""
         t = np.asarray(times, dtype=np.float64).reshape(-1)
-        S, K = len(t), len(self.actors)
+        ids = np.arange(len(self.actors)) if subset is None else np.asarray(subset, dtype=np.int64)
+        S, K = len(t), len(ids)
+        wave, on_road = self._wave[ids], self._on_road[ids]
         s = np.empty((S, K))
-        s0, v, a, w, phi = self._wave_params[self._wave].T
-        s[:, self._wave] = s0 + v * t[:, None] + a * np.sin(w * t[:, None] + phi)
-        for k in np.flatnonzero(~self._wave):
-            s[:, k] = self.actors[k].motion.at(t)
+        s0, v, a, w, phi = self._wave_params[ids[wave]].T
+        s[:, wave] = s0 + v * t[:, None] + a * np.sin(w * t[:, None] + phi)
+        for col in np.flatnonzero(~wave):
+            s[:, col] = self.actors[ids[col]].motion.at(t)
         xy = np.empty((S, K, 2))
         yaw = np.empty((S, K))
-        road = self._on_road
-        if road.any():
-            s_road = s[:, road]
-            xy[:, road] = self.road.offset(s_road.ravel(), np.broadcast_to(self._lateral[road], s_road.shape).ravel()
-                                           ).reshape(S, -1, 2)
-            yaw[:, road] = self.road.heading(s_road)
-        seg = ~road
-        if seg.any():
-            xy[:, seg] = self._seg_start[seg] + s[:, seg, None] * self._seg_dir[seg]
-            yaw[:, seg] = np.arctan2(self._seg_dir[seg, 1], self._seg_dir[seg, 0])
-        yaw = yaw + np.where(self._backwards, np.pi, 0.0)
-        active = (s >= 0.0) & (s <= self._extent)
+        if on_road.any():
+            s_road = s[:, on_road]
+            lateral = np.broadcast_to(self._lateral[ids[on_road]], s_road.shape)
+            xy[:, on_road] = self.road.offset(s_road.ravel(), lateral.ravel()).reshape(S, -1, 2)
+            yaw[:, on_road] = self.road.heading(s_road)
+        seg = ids[~on_road]
+        if len(seg):
+            xy[:, ~on_road] = self._seg_start[seg] + s[:, ~on_road, None] * self._seg_dir[seg]
+            yaw[:, ~on_road] = np.arctan2(self._seg_dir[seg, 1], self._seg_dir[seg, 0])
+        yaw = yaw + np.where(self._backwards[ids], np.pi, 0.0)
+        window = self._window[ids]
+        active = (s >= 0.0) & (s <= self._extent[ids]) & (t[:, None] >= window[:, 0]) & (t[:, None] <= window[:, 1])
         return xy, yaw, active
 
-    def poses(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Poses at (S,) times: T_world_actor (S, K, 4, 4) float64 and active (S, K) bool.
+    def poses(self, times: np.ndarray, subset: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Poses at (S,) times: T_world_actor (S, K, 4, 4) float64 and active (S, K) bool (of ``subset`` only, as
+        :meth:`planar`).
 
         Height: the ground (+ lift); vehicles pitch and roll with the ground's slope, walkers and cyclists stay
         upright."""
-        xy, yaw, active = self.planar(times)
+        ids = np.arange(len(self.actors)) if subset is None else np.asarray(subset, dtype=np.int64)
+        xy, yaw, active = self.planar(times, ids)
         S, K = yaw.shape
-        flat_xy = xy.reshape(-1, 2)
-        z = self.ground.height(flat_xy).reshape(S, K) + self._lift
+        z = self.ground.height(xy.reshape(-1, 2)).reshape(S, K) + self._lift[ids]
         pitch = np.zeros((S, K))
         roll = np.zeros((S, K))
-        if self._vehicle.any():
-            veh = np.broadcast_to(self._vehicle, (S, K))
+        vehicle = self._vehicle[ids]
+        if vehicle.any():
+            veh = np.broadcast_to(vehicle, (S, K))
             grad = self.ground.gradient(xy[veh])
             c, sn = np.cos(yaw[veh]), np.sin(yaw[veh])
             pitch[veh] = -np.arctan(grad[:, 0] * c + grad[:, 1] * sn)  # as the ego's: nose up on a climb < 0
@@ -256,6 +276,7 @@ class Traffic:
         if not self.actors:
             return None
         xy, _, active = self.planar(slice_times[:1])
+        # 5 m more: what the fastest actor covers in a sweep, so culling at the first slice loses none later on.
         near = active[0] & (np.linalg.norm(xy[0] - np.asarray(origin)[:2], axis=1) <= reach + self._radius + 5.0)
         if not near.any():
             return None
@@ -275,8 +296,7 @@ class Traffic:
         normals = np.zeros((M, 3), dtype=np.float32)
         refl = np.zeros(M, dtype=np.float32)
         instance = np.zeros(M, dtype=np.int32)
-        T, _ = self.poses(slice_times)
-        T = T[:, chosen]
+        T, _ = self.poses(slice_times, chosen)
         order = np.argsort(ray_slice, kind="stable")
         bounds = np.searchsorted(ray_slice[order], np.arange(len(slice_times) + 1))
         for k in range(len(slice_times)):
@@ -306,10 +326,11 @@ class Traffic:
             d = dataclasses.asdict(a)
             d["motion"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d["motion"].items()
                            if v != getattr(Motion(), k)}
-            if a.segment is None:
-                del d["segment"]
-            else:
-                d["segment"] = list(a.segment)
+            for key in ("segment", "window"):
+                if d[key] is None:
+                    del d[key]
+                else:
+                    d[key] = list(d[key])
             out.append(d)
         return out
 
@@ -319,8 +340,9 @@ class Traffic:
         actors = []
         for d in data:
             m = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d["motion"].items()}
-            seg = d.get("segment")
-            actors.append(Actor(**{**d, "motion": Motion(**m), "segment": None if seg is None else tuple(seg)}))
+            seg, window = d.get("segment"), d.get("window")
+            actors.append(Actor(**{**d, "motion": Motion(**m), "segment": None if seg is None else tuple(seg),
+                                   "window": None if window is None else tuple(window)}))
         return cls(actors, path_xy, ground)
 
 
@@ -410,15 +432,14 @@ def _boxes_overlap(c1: np.ndarray, yaw1: np.ndarray, h1: np.ndarray, c2: np.ndar
 
 
 @dataclass
-class _Candidates:
-    """Actors proposed for a drive, in priority order, with what each must keep clear of."""
+class _Candidate:
+    """An actor proposed for a drive: alternatives tried in turn (e.g. other lateral offsets), the static clearance
+    it needs (probes (forward, height above its feet, metres), or None: its path is clear by construction), and the
+    shortest time window it may be cut to where the static scene blocks its way (None: never cut)."""
 
-    actors: list[Actor] = dataclasses.field(default_factory=list)
-    clearance: list[tuple[float, float] | None] = dataclasses.field(default_factory=list)  # (height, metres)
-
-    def add(self, actor: Actor, clearance: tuple[float, float] | None = None) -> None:
-        self.actors.append(actor)
-        self.clearance.append(clearance)
+    variants: list[Actor]
+    clearance: tuple[tuple[float, float, float], ...] | None = None
+    min_window_s: float | None = None
 
 
 def _vehicle(rng: np.random.Generator, motion: Motion, lateral: float = 0.0,
@@ -479,13 +500,13 @@ def build_traffic(rng: np.random.Generator, scene: Scene, poses_world: np.ndarra
     L = road.length
     hw, edge, kerb = scene.road_half_width, scene.edge, scene.kerb_height
     cars = scene.style != "campus"
+    cand: list[_Candidate] = []
     t = np.asarray(times_ns, dtype=np.float64) * 1e-9
     T_end = float(t[-1]) + 0.1  # the last sweep runs a period past its stamp
     ego_xy = poses_world[:, :2, 3]
     s_e, _ = road.project(ego_xy)
     lo, hi = max(0.0, float(s_e.min()) - 150.0), min(L, float(s_e.max()) + 150.0)
     ego_speed = float((s_e[-1] - s_e[0]) / (t[-1] - t[0])) if len(t) > 1 else 10.0
-    cand = _Candidates()
 
     def ego_s(target: float) -> float | None:
         """Drive time at which the ego is at arc length ``target`` (None: not during the drive)."""
@@ -499,32 +520,37 @@ def build_traffic(rng: np.random.Generator, scene: Scene, poses_world: np.ndarra
         kt = np.asarray(knots_t)
         g0 = rng.uniform(12.0, 25.0)
         gap = g0 + _smooth(rng, kt, min(3.0, g0 - 10.0), (6.0, 15.0))
-        cand.add(_vehicle(rng, Motion(knots_t=knots_t, knots_s=tuple(float(x) for x in base_s + gap)),
-                          -LANE_OFFSET))
+        cand.append(_Candidate([_vehicle(rng, Motion(knots_t=knots_t, knots_s=tuple(float(x) for x in base_s + gap)),
+                                         -LANE_OFFSET)]))
         if rng.random() < 0.5:
             g0 = rng.uniform(10.0, 20.0)
             gap = g0 + _smooth(rng, kt, 2.0, (6.0, 15.0))
-            cand.add(_vehicle(rng, Motion(knots_t=knots_t, knots_s=tuple(float(x) for x in base_s - gap)),
-                              -LANE_OFFSET))
+            cand.append(_Candidate([_vehicle(rng, Motion(knots_t=knots_t,
+                                                         knots_s=tuple(float(x) for x in base_s - gap)),
+                                             -LANE_OFFSET)]))
     if cars:  # oncoming platoon: a common speed, so no car catches up with the one ahead
         v = rng.uniform(8.0, 14.0)
         s = hi + v * T_end - rng.uniform(0.0, 30.0)
         while s > lo:
             a = rng.uniform(0.0, 1.5)
-            cand.add(_vehicle(rng, Motion(s0=s, v=-v, a=a, w=rng.uniform(0.15, 0.5), phi=rng.uniform(0, 2 * np.pi)),
-                              LANE_OFFSET, van_prob=0.15))
+            m = Motion(s0=s, v=-v, a=a, w=rng.uniform(0.15, 0.5), phi=rng.uniform(0, 2 * np.pi))
+            cand.append(_Candidate([_vehicle(rng, m, LANE_OFFSET, van_prob=0.15)]))
             s -= rng.uniform(18.0, 60.0) / density
-        # Crossing cars at junction-like spots ahead of (and just behind) the drive.
+        # Crossing cars at the junctions ahead of (and just behind) the drive; in a world without junctions, at
+        # spots where a way across happens to be clear.
         span = (max(30.0, float(s_e.min()) - 30.0), min(L - 30.0, float(s_e.max()) + 60.0))
-        n = int(np.ceil(max(span[1] - span[0], 0.0) / 120.0 * density))
-        for _ in range(4 * n):
-            if n == 0 or span[1] <= span[0]:
-                break
-            sj = rng.uniform(*span)
-            extent = _corridor(scene, road, sj, 1.4, 1.15)
+        spots = [j for j in scene.junctions if span[0] <= j <= span[1]]
+        if not scene.junctions and span[1] > span[0]:
+            n = int(np.ceil((span[1] - span[0]) / 120.0 * density))
+            spots = list(rng.uniform(*span, size=4 * n))
+        for sj in spots:
+            extent = _corridor(scene, road, float(sj), 1.4, 1.15)
             if extent is None or min(extent) < edge + 3.0:
                 continue
-            n -= 1
+            if not scene.junctions:
+                if n == 0:
+                    break
+                n -= 1
             right, left = (min(e, 30.0) for e in extent)
             centre = road.position(np.array([sj]))[0]
             h = float(road.heading(np.array([sj]))[0])
@@ -534,16 +560,25 @@ def build_traffic(rng: np.random.Generator, scene: Scene, poses_world: np.ndarra
                 if rng.random() < 0.5:  # from the left side
                     start, end, to_centre = end, start, left
                 v = rng.uniform(4.0, 8.0)
-                meet = ego_s(sj - rng.uniform(-30.0, 60.0))
-                t_c = meet if meet is not None else rng.uniform(0.0, T_end)
-                cand.add(_vehicle(rng, Motion(s0=to_centre - v * t_c, v=v), segment=(*start, *end)), (1.4, 1.15))
-    # Crossing pedestrians at crosswalks (sidewalk to sidewalk; on a campus path, strip to strip).
+                variants = []
+                for _ in range(4):  # crossing before or after the ego passes, whichever keeps clear
+                    meet = ego_s(sj - rng.uniform(-30.0, 60.0))
+                    t_c = meet if meet is not None else rng.uniform(0.0, T_end)
+                    variants.append(_vehicle(rng, Motion(s0=to_centre - v * t_c, v=v),
+                                             segment=tuple(float(x) for x in (*start, *end))))
+                cand.append(_Candidate(variants, _CAR_PROBES))
+    # Crossing pedestrians at crosswalks (sidewalk to sidewalk; on a campus path, strip to strip): at the
+    # junctions, one or two each, where a world has them; else anywhere (and dropped where the way is blocked).
     half = edge - 0.3 if cars else edge + 1.5
     span = (max(10.0, float(s_e.min()) - 20.0), min(L - 10.0, float(s_e.max()) + 50.0))
-    n = int(np.ceil(max(span[1] - span[0], 0.0) / (80.0 if scene.style in ("urban", "campus") else 200.0)
-                    * density))
-    for _ in range(n):
-        sc = rng.uniform(*span)
+    if scene.junctions:
+        crossings = [j + rng.uniform(-4.0, 4.0) for j in scene.junctions if span[0] <= j <= span[1]
+                     for _ in range(1 + int(rng.random() < 0.5))]
+    else:
+        n = int(np.ceil(max(span[1] - span[0], 0.0) / (80.0 if scene.style in ("urban", "campus") else 200.0)
+                        * density))
+        crossings = list(rng.uniform(*span, size=n)) if span[1] > span[0] else []
+    for sc in crossings:
         centre = road.position(np.array([sc]))[0]
         h = float(road.heading(np.array([sc]))[0])
         normal = np.array([-np.sin(h), np.cos(h)])
@@ -551,9 +586,13 @@ def build_traffic(rng: np.random.Generator, scene: Scene, poses_world: np.ndarra
         if rng.random() < 0.5:
             start, end = end, start
         v = rng.uniform(1.0, 1.6)
-        meet = ego_s(sc - rng.uniform(-20.0, 50.0))
-        t_c = meet if meet is not None else rng.uniform(0.0, T_end)
-        cand.add(_walker(rng, Motion(s0=half - v * t_c, v=v), segment=(*start, *end)), (1.0, 0.35))
+        variants = []
+        for _ in range(3):
+            meet = ego_s(sc - rng.uniform(-20.0, 50.0))
+            t_c = meet if meet is not None else rng.uniform(0.0, T_end)
+            variants.append(_walker(rng, Motion(s0=half - v * t_c, v=v),
+                                    segment=tuple(float(x) for x in (*start, *end))))
+        cand.append(_Candidate(variants, _WALKER_PROBES))
     # Walkers and cyclists along the road: (lateral range, lift) per side for each style.
     if scene.style in ("urban", "suburban"):
         walk_band, walk_lift = (hw + 0.3, edge - 0.3), kerb
@@ -571,16 +610,22 @@ def build_traffic(rng: np.random.Generator, scene: Scene, poses_world: np.ndarra
         count = rng.poisson(walk_per_100 * density * (hi - lo) / 100.0)
         for s0 in np.sort(rng.uniform(lo, hi, size=count)):
             v = rng.uniform(0.9, 1.7) * rng.choice([-1.0, 1.0])
-            m = Motion(s0=s0, v=v, a=rng.uniform(0.0, 0.3), w=rng.uniform(0.5, 1.5), phi=rng.uniform(0, 2 * np.pi))
-            cand.add(_walker(rng, m, side * rng.uniform(*walk_band), lift=walk_lift), (1.0, 0.35))
+            m = Motion(s0=float(s0), v=float(v), a=rng.uniform(0.0, 0.3), w=rng.uniform(0.5, 1.5),
+                       phi=rng.uniform(0, 2 * np.pi))
+            walker = _walker(rng, m, 0.0, lift=walk_lift)
+            cand.append(_Candidate([dataclasses.replace(walker, lateral=float(side * lat))
+                                    for lat in rng.uniform(*walk_band, size=3)], _WALKER_PROBES, 4.0))
         count = rng.poisson(bike_per_100 * density * (hi - lo) / 100.0)
         for s0 in np.sort(rng.uniform(lo, hi, size=count)):
             # On the shoulder with the traffic of that side; on sidewalks and paths either way.
             sign = side if scene.style == "road" else rng.choice([-1.0, 1.0])
             v = rng.uniform(3.0, 6.0) * sign
-            m = Motion(s0=s0, v=v, a=rng.uniform(0.0, 1.0), w=rng.uniform(0.2, 0.8), phi=rng.uniform(0, 2 * np.pi))
-            cand.add(_cyclist(rng, m, side * rng.uniform(*bike_band), lift=bike_lift), (1.0, 0.45))
-    return Traffic(_accept(cand, scene, road, poses_world, t, T_end, ego), scene.path_xy, scene.ground)
+            m = Motion(s0=float(s0), v=float(v), a=rng.uniform(0.0, 1.0), w=rng.uniform(0.2, 0.8),
+                       phi=rng.uniform(0, 2 * np.pi))
+            rider = _cyclist(rng, m, 0.0, lift=bike_lift)
+            cand.append(_Candidate([dataclasses.replace(rider, lateral=float(side * lat))
+                                    for lat in rng.uniform(*bike_band, size=3)], _CYCLIST_PROBES, 3.0))
+    return Traffic(_accept(cand, scene, poses_world, t, T_end, ego), scene.path_xy, scene.ground)
 
 
 def _smooth(rng: np.random.Generator, t: np.ndarray, amplitude: float, periods: tuple[float, float]) -> np.ndarray:
@@ -591,15 +636,17 @@ def _smooth(rng: np.random.Generator, t: np.ndarray, amplitude: float, periods: 
     return 0.5 * amplitude * out
 
 
-def _accept(cand: _Candidates, scene: Scene, road: Polyline, poses_world: np.ndarray, t: np.ndarray, T_end: float,
+def _accept(cand: list[_Candidate], scene: Scene, poses_world: np.ndarray, t: np.ndarray, T_end: float,
             ego: str) -> list[Actor]:
-    """The candidates, in order, that keep clear of the static scene (where asked), of the ego and of every actor
-    accepted before them, at every time of the drive (every 50 ms)."""
-    if not cand.actors:
+    """For each candidate in order, its first variant that keeps clear of the static scene (where asked; else cut
+    to its longest clear time window, if that is long enough), of the ego and of every actor accepted before it,
+    at every time of the drive (every 50 ms)."""
+    flat = [a for c in cand for a in c.variants]
+    if not flat:
         return []
     grid = np.arange(0.0, T_end + 0.5 * _GRID_S, _GRID_S)
-    probe = Traffic(cand.actors, scene.path_xy, scene.ground)
-    xy, yaw, active = probe.planar(grid)  # (G, K, ...)
+    probe = Traffic(flat, scene.path_xy, scene.ground)
+    xy, yaw, active = probe.planar(grid)  # (G, K, ...) over every variant
     half = probe._half + _MARGIN
     # The ego on the grid: its footprint around the sensor, heading along its x axis.
     ego_xy = np.stack([np.interp(grid, t, poses_world[:, i, 3]) for i in range(2)], -1) if len(t) > 1 \
@@ -607,30 +654,57 @@ def _accept(cand: _Candidates, scene: Scene, road: Polyline, poses_world: np.nda
     heading = np.unwrap(np.arctan2(poses_world[:, 1, 0], poses_world[:, 0, 0]))
     ego_yaw = np.interp(grid, t, heading) if len(t) > 1 else np.full(len(grid), heading[0])
     ego_half = np.array([2.4, 1.0]) if ego == "vehicle" else np.array([0.5, 0.5])
-    accepted: list[int] = []
-    for k in range(len(cand.actors)):
-        on = active[:, k]
-        if not on.any():
-            continue
-        if cand.clearance[k] is not None:
-            height, metres = cand.clearance[k]
-            path = xy[on, k]
-            travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-            marks = np.searchsorted(travelled, np.arange(0.0, travelled[-1], 0.5))  # every half metre of its way
-            pts_xy = path[np.unique(np.append(marks, len(path) - 1))]
-            pts = np.column_stack([pts_xy, scene.ground.height(pts_xy) + height + probe._lift[k]])
-            if scene.distance(pts).min() < metres:
+    accepted: list[tuple[int, Actor]] = []  # (column in the probe, the actor as accepted)
+    on_accepted: list[np.ndarray] = []  # (G,) when each accepted actor exists
+    k = 0
+    for c in cand:
+        columns = range(k, k + len(c.variants))
+        k += len(c.variants)
+        for col in columns:
+            actor, on = flat[col], active[:, col].copy()
+            if not on.any():
                 continue
-        if _boxes_overlap(ego_xy[on], ego_yaw[on], ego_half, xy[on, k], yaw[on, k], half[k]).any():
-            continue
-        if accepted:
-            others = np.array(accepted)
-            both = on[:, None] & active[:, others]
-            close = both & (np.linalg.norm(xy[:, others] - xy[:, k, None], axis=-1)
-                            < probe._radius[others] + probe._radius[k] + 2.0 * _MARGIN)
-            g, j = np.nonzero(close)
-            if len(g) and _boxes_overlap(xy[g, others[j]], yaw[g, others[j]], half[others[j]], xy[g, k], yaw[g, k],
-                                         half[k]).any():
+            if c.clearance is not None:
+                g = np.flatnonzero(on)[::2]  # every 0.1 s of its way: a cyclist's 0.6 m at most
+                forward = np.stack([np.cos(yaw[g, col]), np.sin(yaw[g, col])], axis=-1)
+                near = np.zeros(len(g), dtype=bool)
+                for x in sorted({x for x, _, _ in c.clearance}):
+                    at = xy[g, col] + x * forward
+                    feet = scene.ground.height(at) + actor.lift
+                    for height, metres in ((h, m) for px, h, m in c.clearance if px == x):
+                        near |= scene.distance(np.column_stack([at, feet + height])) < metres
+                blocked = np.zeros(len(grid), dtype=bool)
+                for shift in (-1, 0, 1):  # a blocked sample blocks the unsampled steps beside it as well
+                    blocked[np.clip(g + shift, 0, len(grid) - 1)[near]] = True
+                if blocked.any():
+                    window = _longest_run(on & ~blocked)
+                    if c.min_window_s is None or window is None or (window[1] - window[0]) * _GRID_S < c.min_window_s:
+                        continue
+                    on[:] = False
+                    on[window[0]:window[1]] = True
+                    actor = dataclasses.replace(actor, window=(float(grid[window[0]]), float(grid[window[1] - 1])))
+            if _boxes_overlap(ego_xy[on], ego_yaw[on], ego_half, xy[on, col], yaw[on, col], half[col]).any():
                 continue
-        accepted.append(k)
-    return [cand.actors[k] for k in accepted]
+            if accepted:
+                others = np.array([a for a, _ in accepted])
+                both = on[:, None] & np.stack(on_accepted, axis=1)
+                close = both & (np.linalg.norm(xy[:, others] - xy[:, col, None], axis=-1)
+                                < probe._radius[others] + probe._radius[col] + 2.0 * _MARGIN)
+                gi, j = np.nonzero(close)
+                if len(gi) and _boxes_overlap(xy[gi, others[j]], yaw[gi, others[j]], half[others[j]], xy[gi, col],
+                                              yaw[gi, col], half[col]).any():
+                    continue
+            accepted.append((col, actor))
+            on_accepted.append(on)
+            break
+    return [a for _, a in accepted]
+
+
+def _longest_run(mask: np.ndarray) -> tuple[int, int] | None:
+    """[start, stop) of the longest run of True in a (G,) mask, None when it has none."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    if not len(edges):
+        return None
+    starts, stops = edges[::2], edges[1::2]
+    best = int(np.argmax(stops - starts))
+    return int(starts[best]), int(stops[best])

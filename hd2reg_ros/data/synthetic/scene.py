@@ -25,6 +25,9 @@ of the scene as it was:
 - ``vegetation='dense'``: more vegetation added to the same scene: street trees in pits and planted strips along
   the kerb (urban), front-yard shrubs and trees and more hedges (suburban), hedgerows, thickets and tree lines
   (road), shrub beds and trees along the path (campus). Hedges get lumpy tops (jittered spheres along the ridge).
+- ``junctions=(s, ...)``: cross streets at these arc lengths: every object (but the ground and the kerbs) whose
+  extent along the road reaches within ``JUNCTION_HALF_WIDTH`` of one is taken out after placement, so crossing
+  traffic has a way through (a world with traffic has them, :mod:`.world`); the rest stays as it was.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ from .trajectory import Polyline
 STYLES = ("urban", "suburban", "road", "campus")
 TERRAINS = ("gentle", "rough")
 VEGETATION = ("normal", "dense")
+JUNCTION_HALF_WIDTH = 6.0
+"""Half width (along the road) of the cross street cleared at each junction, metres."""
 
 # Per style: road half width (lanes + parking), sidewalk width and kerb height (the raised strip beside the road).
 _ROAD = {
@@ -121,6 +126,7 @@ class Scene:
     counts: dict[str, int] = field(default_factory=dict)
     sidewalk: float = 0.0
     kerb_height: float = 0.0
+    junctions: tuple[float, ...] = ()
 
     @property
     def edge(self) -> float:
@@ -180,28 +186,69 @@ def _yaw_matrix(yaw: float) -> np.ndarray:
 
 
 class _MeshBuilder:
-    """Collects triangle soups per mesh group, then builds the ray-casting scene."""
+    """Collects triangle soups per mesh group, then builds the ray-casting scene.
+
+    Parts form objects: a part with a kind starts a new object, a part without one belongs to the object before it
+    (a tree's crown to its trunk), unless ``obj`` names the object (a facade's relief, added after its row).
+    """
 
     def __init__(self) -> None:
         self.parts: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        self.part_objects: dict[str, list[int]] = {}
+        self.object_kinds: list[str | None] = []
         self.counts: dict[str, int] = {}
 
+    @property
+    def last_object(self) -> int:
+        """Id of the object most recently started."""
+        return len(self.object_kinds) - 1
+
     def add(self, group: str, vertices: np.ndarray, triangles: np.ndarray, reflectance: float | np.ndarray,
-            kind: str | None = None) -> None:
+            kind: str | None = None, obj: int | None = None) -> None:
         refl = np.broadcast_to(np.asarray(reflectance, dtype=np.float32), (len(triangles),))
         self.parts.setdefault(group, []).append((vertices, triangles, refl))
         if kind is not None:  # object census for Scene.counts; parts of an object pass no kind
             self.counts[kind] = self.counts.get(kind, 0) + 1
+        if obj is None:
+            if kind is not None or not self.object_kinds:
+                self.object_kinds.append(kind)
+            obj = self.last_object
+        self.part_objects.setdefault(group, []).append(obj)
 
     def add_template(self, group: str, kind: str, scale: tuple[float, float, float], yaw: float,
                      origin: np.ndarray, reflectance: float, jitter: float = 0.0,
-                     rng: np.random.Generator | None = None, label: str | None = None) -> None:
+                     rng: np.random.Generator | None = None, label: str | None = None,
+                     obj: int | None = None) -> None:
         """A template scaled per axis, optionally jittered radially per vertex, turned by yaw, placed at origin."""
         v, t = _template(kind)
         v = v * np.asarray(scale)
         if jitter > 0.0:
             v = v * (1.0 + rng.uniform(-jitter, jitter, size=(len(v), 1)))
-        self.add(group, v @ _yaw_matrix(yaw).T + np.asarray(origin), t, reflectance, label)
+        self.add(group, v @ _yaw_matrix(yaw).T + np.asarray(origin), t, reflectance, label, obj)
+
+    def remove_along(self, path: Polyline, windows: np.ndarray, keep: tuple[str, ...]) -> None:
+        """Take out every object with a part in a group not in ``keep`` whose extent in arc length along ``path``
+        overlaps one of the (W, 2) [s0, s1] windows."""
+        hit: set[int] = set()
+        for group, parts in self.parts.items():
+            if group in keep:
+                continue
+            s, _ = path.project(np.concatenate([v[:, :2] for v, _, _ in parts]))
+            starts = np.cumsum([0] + [len(v) for v, _, _ in parts[:-1]])
+            lo, hi = np.minimum.reduceat(s, starts), np.maximum.reduceat(s, starts)
+            overlap = ((lo[:, None] <= windows[None, :, 1]) & (hi[:, None] >= windows[None, :, 0])).any(axis=1)
+            hit.update(np.asarray(self.part_objects[group])[overlap].tolist())
+        for group in list(self.parts):
+            objects = self.part_objects[group]
+            kept = [k for k, o in enumerate(objects) if o not in hit]
+            self.parts[group] = [self.parts[group][k] for k in kept]
+            self.part_objects[group] = [objects[k] for k in kept]
+            if not self.parts[group]:
+                del self.parts[group], self.part_objects[group]
+        for o in hit:
+            kind = self.object_kinds[o]
+            if kind is not None:
+                self.counts[kind] -= 1
 
     def build(self) -> tuple[o3d.t.geometry.RaycastingScene, dict[str, o3d.t.geometry.TriangleMesh],
                              np.ndarray, np.ndarray]:
@@ -408,7 +455,8 @@ def _parked_cars(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generato
 def _row_of_blocks(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator, side: float,
                    frontage: tuple[float, float], depth: tuple[float, float], height: tuple[float, float],
                    setback: tuple[float, float], gap_prob: float, gap: tuple[float, float], roof: bool) -> list:
-    """Buildings along one side; returns (s, frontage, setback, depth, centre xy, yaw, height) of each."""
+    """Buildings along one side; returns (s, frontage, setback, depth, centre xy, yaw, height, object id) of
+    each."""
     placed = []
     s = rng.uniform(0.0, 5.0)
     while s < layout.path.length:
@@ -425,13 +473,13 @@ def _row_of_blocks(builder: _MeshBuilder, layout: _Layout, rng: np.random.Genera
         top = _box(builder, "buildings", layout, xy, yaw, f, d, h, rng.uniform(0.2, 0.8), label="buildings")
         if roof:
             _gable_roof(builder, xy, yaw, f, d, top, rng.uniform(1.5, 3.0), rng.uniform(0.1, 0.4))
-        placed.append((s, f, back, d, xy, yaw, h))
+        placed.append((s, f, back, d, xy, yaw, h, builder.last_object))
         s += f + (rng.uniform(*gap) if rng.random() < gap_prob else 0.0)
     return placed
 
 
 def _facade(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator, xy: np.ndarray, yaw: float,
-            frontage: float, depth: float, height: float, side: float) -> None:
+            frontage: float, depth: float, height: float, side: float, obj: int | None = None) -> None:
     """Relief on a street front: pilasters every 3-6 m and the odd doorstep, so facades are not bare planes."""
     R = _yaw_matrix(yaw)[:2, :2]
     base = layout.base_z(xy, yaw, frontage, depth)
@@ -442,11 +490,11 @@ def _facade(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator, xy
         local = np.array([x, -side * (0.5 * depth + 0.5 * p)])  # the front faces the road (-side in local y)
         h = height if rng.random() < 0.5 else rng.uniform(3.5, 5.0)
         builder.add_template("buildings", "box", (w, p, ground + h - base), yaw, [*(xy + R @ local), base],
-                             rng.uniform(0.2, 0.8))
+                             rng.uniform(0.2, 0.8), obj=obj)
         if rng.random() < 0.2:
             local = np.array([x + rng.uniform(1.0, 2.0), -side * (0.5 * depth + 0.4)])
             builder.add_template("buildings", "box", (1.5, 0.8, ground + layout.kerb_height + 0.15 - base), yaw,
-                                 [*(xy + R @ local), base], 0.4)
+                                 [*(xy + R @ local), base], 0.4, obj=obj)
         x += rng.uniform(3.0, 6.0)
 
 
@@ -489,10 +537,10 @@ def _street_furniture(builder: _MeshBuilder, layout: _Layout, rng: np.random.Gen
 
 def _urban(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator) -> None:
     for side in (-1.0, 1.0):
-        for _, f, _, d, xy, yaw, h in _row_of_blocks(
+        for _, f, _, d, xy, yaw, h, obj in _row_of_blocks(
                 builder, layout, rng, side, frontage=(10.0, 30.0), depth=(10.0, 25.0), height=(8.0, 30.0),
                 setback=(0.6, 2.0), gap_prob=0.35, gap=(2.0, 8.0), roof=False):
-            _facade(builder, layout, rng, xy, yaw, f, d, h, side)
+            _facade(builder, layout, rng, xy, yaw, f, d, h, side, obj)
         sidewalk_mid = side * (layout.half_width + 0.6)
         for s in np.arange(rng.uniform(0.0, 20.0), layout.path.length, rng.uniform(20.0, 35.0)):
             xy, yaw = layout.frame(s, sidewalk_mid)
@@ -512,7 +560,7 @@ def _suburban(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator) 
     for side in (-1.0, 1.0):
         houses = _row_of_blocks(builder, layout, rng, side, frontage=(8.0, 14.0), depth=(8.0, 12.0),
                                 height=(3.0, 6.0), setback=(5.0, 12.0), gap_prob=1.0, gap=(6.0, 20.0), roof=True)
-        for s, f, back, _, _, _, _ in houses:
+        for s, f, back, *_ in houses:
             fence = side * (layout.edge + 0.6)
             roll = rng.random()
             if roll < 0.35:  # hedge
@@ -716,7 +764,7 @@ def _dense_vegetation(builder: _MeshBuilder, layout: _Layout, rng: np.random.Gen
 def build_scene(rng: np.random.Generator, style: str, path_xy: np.ndarray, flat_ground: bool = False,
                 ground_extent_m: float = 90.0, terrain: str = "gentle", vegetation: str = "normal",
                 terrain_rng: np.random.Generator | None = None,
-                vegetation_rng: np.random.Generator | None = None) -> Scene:
+                vegetation_rng: np.random.Generator | None = None, junctions: tuple[float, ...] = ()) -> Scene:
     """Build a scene around a road.
 
     Args:
@@ -730,6 +778,7 @@ def build_scene(rng: np.random.Generator, style: str, path_xy: np.ndarray, flat_
         vegetation: ``'normal'`` (the style's own) or ``'dense'`` (more added; needs ``vegetation_rng``).
         terrain_rng, vegetation_rng: the options' own streams; ``rng`` makes the same draws either way, so the
             options change the relief or add vegetation and leave the rest of the scene as it was.
+        junctions: arc lengths of cross streets to clear (module docstring).
     """
     if style not in _PLACERS:
         raise ValueError(f"unknown style {style!r}; choose from {STYLES}")
@@ -756,7 +805,12 @@ def build_scene(rng: np.random.Generator, style: str, path_xy: np.ndarray, flat_
         if vegetation_rng is None:
             raise ValueError("vegetation='dense' needs vegetation_rng")
         _dense_vegetation(builder, layout, vegetation_rng, style)
+    junctions = tuple(float(j) for j in junctions)
+    if junctions:
+        windows = np.array(junctions)[:, None] + [-JUNCTION_HALF_WIDTH, JUNCTION_HALF_WIDTH]
+        builder.remove_along(path, windows, keep=("ground", "kerb"))
     raycasting, meshes, reflectance, offsets = builder.build()
     return Scene(raycasting=raycasting, meshes=meshes, reflectance=reflectance, triangle_offsets=offsets,
                  ground=ground, path_xy=path.xy, style=style, road_half_width=layout.half_width,
-                 counts=dict(builder.counts), sidewalk=layout.sidewalk, kerb_height=layout.kerb_height)
+                 counts=dict(builder.counts), sidewalk=layout.sidewalk, kerb_height=layout.kerb_height,
+                 junctions=junctions)

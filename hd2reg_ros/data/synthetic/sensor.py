@@ -190,7 +190,7 @@ class SensorModel:
             static = idx[~on_actor]
             reflectance[~on_actor] = scene.reflectance_at(hits["geometry_ids"].numpy()[static],
                                                           hits["primitive_ids"].numpy()[static])
-            instance = actor_hits.instance[idx]
+            instance = np.where(on_actor, actor_hits.instance[idx], 0).astype(np.int32)  # a nearer wall hides it
         cos_incidence = np.abs(np.einsum("ij,ij->i", dirs_world[idx], normals.astype(np.float64)))
         intensity = reflectance * cos_incidence + rng.normal(0.0, self.intensity_noise_sigma, size=len(idx))
         return dirs[idx] * r[:, None], np.clip(intensity, 0.0, 1.0).astype(np.float32), times[idx], instance

@@ -17,7 +17,8 @@ see :mod:`..kitti`) and ``xi_i`` (``sweep_twists`` in ``synthetic.json``, body f
 A moving, rough world (all opt-in; the defaults give byte-identical output to a world without these options):
 
 - ``traffic=True``: moving cars and vans in both lanes (a lead car ahead of the ego in its lane), crossing traffic
-  at junction-like spots, pedestrians and cyclists (:mod:`.actors`), drawn per drive
+  at junctions (cross streets every 120-250 m, cleared of the objects in their way: the only change traffic makes
+  to the static scene), pedestrians and cyclists (:mod:`.actors`), drawn per drive
   (:meth:`SyntheticWorld.traffic_for`), ray cast at each ray's time (time slices) with motion distortion, at the
   stamp without. Every point gets a label, 0 static / 1 moving, and its actor's instance id
   (``labels/%06d.label``, :mod:`.labels`); ``synthetic.json`` stores the drive's actors (:func:`load_traffic`).
@@ -29,7 +30,8 @@ A moving, rough world (all opt-in; the defaults give byte-identical output to a 
 
 ``hd2reg synth --dynamic`` (or ``**DYNAMIC_WORLD``) turns all four on. Each option draws from its own random stream
 (world: ``[seed, 0]``; drive and sensor: ``[seed, 1]``; traffic: ``[seed, 2]``; terrain: ``[seed, 3]``;
-vegetation: ``[seed, 4]``), so e.g. a world with traffic has the same static scene and drive as one without.
+vegetation: ``[seed, 4]``; junctions: ``[seed, 6]``), so e.g. a world with traffic has the same static scene (but for
+its junctions) and the same drive as one without.
 """
 
 from __future__ import annotations
@@ -86,7 +88,8 @@ class SyntheticWorld:
         sensor: preset name (``'hdl64'``, ``'vlp32'``, ``'vlp16'``) or a :class:`SensorModel`.
         flat_ground: the plane z = 0 instead of rolling terrain.
         length_m: road length; a drive of F frames at 10 Hz needs ``length_for_frames(F)``.
-        traffic: drives in this world have moving actors (:meth:`traffic_for`, used by :func:`generate_sequence`).
+        traffic: drives in this world have moving actors (:meth:`traffic_for`, used by :func:`generate_sequence`);
+            the scene gets junctions for the crossing traffic (``scene.junctions``; not on ``'campus'``).
         terrain: ``'gentle'`` (rolling, slopes <= 1.5 %) or ``'rough'`` (:mod:`.terrain`).
         vegetation: ``'normal'`` or ``'dense'``.
         vibration: :meth:`trajectory` adds body vibration to vehicle drives.
@@ -109,10 +112,12 @@ class SyntheticWorld:
         self.vibration = bool(vibration)
         rng = np.random.default_rng([self.seed, 0])  # world stream, apart from the drives' streams
         self.path_xy: np.ndarray = road_centreline(rng, self.length_m)
+        junctions = _junctions(np.random.default_rng([self.seed, 6]), self.length_m) \
+            if self.traffic and style != "campus" else ()
         self.scene: Scene = build_scene(rng, style, self.path_xy, flat_ground=self.flat_ground, terrain=terrain,
                                         vegetation=vegetation,
                                         terrain_rng=np.random.default_rng([self.seed, 3]),
-                                        vegetation_rng=np.random.default_rng([self.seed, 4]))
+                                        vegetation_rng=np.random.default_rng([self.seed, 4]), junctions=junctions)
 
     @property
     def options(self) -> WorldOptions:
@@ -201,6 +206,15 @@ class SyntheticWorld:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(**{**state, "sensor": SensorModel(**state["sensor"])})
+
+
+def _junctions(rng: np.random.Generator, length_m: float) -> tuple[float, ...]:
+    """Arc lengths of cross streets: every 120-250 m, the first 40-150 m in, none within 30 m of the road's end."""
+    out, s = [], rng.uniform(40.0, 150.0)
+    while s < length_m - 30.0:
+        out.append(float(s))
+        s += rng.uniform(120.0, 250.0)
+    return tuple(out)
 
 
 def load_world(seq_dir: str | Path) -> tuple[SyntheticWorld, np.ndarray]:
