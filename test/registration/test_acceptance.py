@@ -341,3 +341,22 @@ def test_real_ouster_pairs_with_traffic_are_accepted(real_data, target):
     assert result.success, result.reason
     assert result.evidence["free_space_violation_all"] > 0.03 and result.evidence["object_clusters"] >= 1
     assert rte_m(result.T_target_source, ks.T_target_source(target, target + 1)) < 0.2
+
+
+def test_a_moving_car_in_a_synthetic_pair_leaves_the_right_pose_accepted():
+    # Two HDL-64 scans 1 s apart in a world with traffic (the lead car, oncoming cars, pedestrians): the right pose
+    # puts the source's moving actors where the target saw through (11 % of the visible structure). HD2Reg
+    # registers it; judged with every violation counted, the same evidence is refused.
+    from hd2reg_ros.data.synthetic.world import dynamic_pair
+
+    pair = dynamic_pair(seed=0, sensor="hdl64", style="urban", frames_apart=10)
+    assert pair.source_labels.sum() > 100  # moving points in the source
+    cfg = Config()
+    result = HD2RegRegistrar(cfg).register(pair.source, pair.target)
+    assert result.success, result.reason
+    assert rte_m(result.T_target_source, pair.T_target_source) < 0.1
+    assert rre_deg(result.T_target_source, pair.T_target_source) < 0.3
+    evidence = Evidence.from_dict(result.evidence)
+    assert evidence.object_clusters >= 1 and evidence.free_space_violation < 0.03
+    evidence.free_space_violation = evidence.free_space_violation_all
+    assert accept(evidence, cfg).startswith("acceptance: free-space violation")
