@@ -121,13 +121,11 @@ def test_a_planted_wrong_keyframe_correction_is_not_applied(world):
     planted[:3, 3] = [0.0, 0.0, 1.3]
     odom = TrackedOdometry(GroundTruthRegistrar(world, cfg, plant=planted), cfg)
     steps = run(odom, world)
-    assert odom.counters["keyframe_disagreements"] >= 2
-    assert odom.counters["keyframe_corrections_refused"] == odom.counters["keyframe_disagreements"]
-    # Only the first motion's check (right, millimetres from the tracking) may correct anything.
-    assert odom.counters["keyframe_corrections"] <= 1 and odom.counters["keyframe_correction_max_m"] < 0.01
+    assert odom.counters["keyframe_disagreements"] == odom.counters["keyframe_corrections_refused"] == 3
+    assert odom.counters["keyframe_corrections"] == 0 and odom.counters["keyframe_correction_max_m"] == 0.0
     told = [s for s in steps.values() if "tracking kept" in s.reason]
     assert len(told) == 3 and all("registrar off the tracking by 1.30 m" in s.reason for s in told)
-    assert all("0.0" in s.correction for s in steps.values() if s.correction)
+    assert not any(s.correction for s in steps.values())
     assert max(error(world, steps, i)[0] for i in steps) < 0.05  # the poses stay the tracking's, right
 
 
@@ -239,11 +237,12 @@ def test_a_rotation_a_hair_off_orthogonal_does_not_abort_the_process(world):
     assert why == "" and np.allclose(T, np.eye(4), atol=1e-3)
 
 
-def test_a_jump_tracking_absorbs_is_caught_by_the_next_keyframe_check(world):
-    # From stamp 15 on, the scans are those 5 frames (2.5 m) ahead: a mis-stamped or kidnapped sensor. On this
-    # ground-dominated scene ICP from the prediction settles inside the gate's tolerance, 2.3 m from the truth:
-    # tracking alone cannot tell. The next keyframe check (every 4 m here) disagrees beyond a plausible drift but
-    # fits the keyframe pair clearly better: counted, applied and told by the step; from there the poses are right.
+def test_a_jump_is_caught_and_the_poses_are_right_again(world):
+    # From stamp 15 on, the scans are those 5 frames (2.5 m) ahead: a mis-stamped or kidnapped sensor. Tracking
+    # either rejects it (the registrar places it after the next frame's cross-check) or absorbs it inside the
+    # gate's tolerance, where the next keyframe check (every 4 m here) fits the pair clearly better and corrects it
+    # (test_keyframe_evidence covers that rule on its own). Either way the jump is caught within a keyframe and
+    # the poses are right from there.
     cfg = config(**{"odometry.keyframe_distance_m": 4.0})
     reg = GroundTruthRegistrar(world, cfg)
     odom = TrackedOdometry(reg, cfg)
@@ -253,12 +252,12 @@ def test_a_jump_tracking_absorbs_is_caught_by_the_next_keyframe_check(world):
         i = k if k < 15 else k + 5
         steps.append((i, odom.add(int(stamps[k]), scan(world, i))))
     odom.close()
-    assert odom.counters["keyframe_disagreements"] == 1
-    caught = next(k for k, (_, s) in enumerate(steps) if "re-anchored on the registrar by 2." in s.correction)
-    assert caught > 15
-    assert "fitting the keyframes clearly better" in steps[caught][1].correction
+    caught = next(k for k, (_, s) in enumerate(steps) if k >= 15 and (s.path == REGISTER or s.correction))
+    assert caught <= 19
     for i, s in steps[caught:]:
-        assert rte_m(s.T_world_frame, invert(poses[0]) @ poses[i]) < 0.1
+        if s.status == OK:  # a bridged frame carries the prediction, whose velocity the jump spoiled
+            assert rte_m(s.T_world_frame, invert(poses[0]) @ poses[i]) < 0.1
+    assert steps[-1][1].status == OK
 
 
 def test_vgicp_refinement_removes_the_point_to_point_bias_on_a_hand_held_livox_walk():

@@ -129,11 +129,12 @@ class BenchmarkTables:
                  "local-map tracking with HD2Reg + GICP at start-up, on rejections and at keyframes; "
                  "`every_frame`: the registrar on every consecutive pair. Bad steps: `ok` poses more than 0.5 m "
                  "or 2 deg off the ground truth from the frame they were measured from (peers: from the previous "
-                 "output). Registrar calls: registrations run (HD2Reg or FPFH). Times: lock-step, one frame after "
+                 "output); *any status*: every published pose (bridged and lost too) against its predecessor's "
+                 "true motion. Registrar calls: registrations run (HD2Reg or FPFH). Times: lock-step, one frame after "
                  "the other, the keyframe checks' time included.", "",
                  "| sequence | feed | method | strategy | drift % | rot. drift deg/100 m | segments m | ATE m | "
-                 "ms/frame | p95 ms | bad steps | registrar calls | frame status |",
-                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                 "ms/frame | p95 ms | bad steps | bad steps, any status | registrar calls | frame status |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in self.odometry_rows:
             seg = r.get("drift_lengths_m") or []
             seg = f"{seg[0]}-{seg[-1]}" if len(seg) > 1 else (str(seg[0]) if seg else "n/a")
@@ -142,6 +143,7 @@ class BenchmarkTables:
                          f"{_fmt(r.get('drift_t_pct'), '.2f')} | {_fmt(r.get('drift_r_deg_per_100m'), '.3f')} | "
                          f"{seg} | {_fmt(r.get('ate_m'), '.3f')} | {_fmt(r.get('mean_ms'), '.0f')} | "
                          f"{_fmt(r.get('p95_ms'), '.0f')} | {r.get('bad_steps', 'n/a')} | "
+                         f"{r.get('bad_steps_any', 'n/a')} | "
                          f"{'-' if calls is None else calls} | {r.get('status', '')} |")
         lines += ["", "## KITTI-protocol pairs (~10 m apart)", "",
                   "| sequence | method | pairs | RR | RRE mean deg | RTE mean m | RRE median | RTE median | ms/pair | "
@@ -253,17 +255,19 @@ class Benchmark:
                     stamps, poses, ms, frames_used = run.stamps_ns, run.poses, run.frame_ms, np.asarray(idx)[run.kept]
                     status = run.status_counts(with_path=True)
                     bad = bad_steps(stamps, poses, seq.poses_lidar, frames_used, run.statuses, run.anchors_ns)
+                    bad_any = bad_steps(stamps, poses, seq.poses_lidar, frames_used)
                     calls = counting.calls
                 else:
                     stamps, poses, ms = run_frame_odometry(PEERS[name](), frames())
                     frames_used, status, calls = np.asarray(idx), {}, None
-                    bad = bad_steps(stamps, poses, seq.poses_lidar, frames_used)
+                    bad = bad_any = bad_steps(stamps, poses, seq.poses_lidar, frames_used)
                 gt = invert(seq.poses_lidar[frames_used[0]]) @ seq.poses_lidar[frames_used]
                 m = write_odometry_outputs(out, stamps, poses, gt, seq.Tr, ms, extra={"backend": name,
                                                                                      "strategy": strategy})
                 self.tables.odometry_rows.append({
                     "sequence": label, "feed": feed, "method": name, "strategy": strategy, **m,
-                    "p95_ms": float(np.percentile(ms, 95)), "bad_steps": len(bad), "registrar_calls": calls,
+                    "p95_ms": float(np.percentile(ms, 95)), "bad_steps": len(bad), "bad_steps_any": len(bad_any),
+                    "registrar_calls": calls,
                     "status": ", ".join(f"{k} {v}" for k, v in sorted(status.items()))})
 
     def pair_functions(self) -> dict:

@@ -12,7 +12,8 @@ undulating terrain: four such corrections, each published as a jump). So the cor
 - within a plausible tracking drift (``|R - M|`` within three results' noise, 3x ``base_translation_m`` /
   ``base_rotation_deg``, plus ``keyframe_correction_max_pct`` % of the keyframes' distance in translation and
   ``keyframe_correction_max_deg_per_m`` per metre in rotation: local-map tracking drifts about 1 % on the
-  benchmark's drives) R is applied when it fits at least as well as M;
+  benchmark's drives) R is applied when it fits better than M (``Fit.better_than``: by a margin, since R is its
+  own GICP optimum on this pair);
 - beyond it, only when R fits clearly better (``Fit.clearly_better_than``): a tracking that jumped (a kidnapped
   or mis-stamped scan that ICP absorbed) is caught, a registrar result off by a metre in z on relief is not
   applied.
@@ -34,6 +35,8 @@ from .motion_model import deviation
 
 SCORE_VOXEL_M = 0.5  # both keyframes at this voxel before scoring (the tracking map's scale)
 SCORE_GATE_M = 1.0  # a new-keyframe point within this of the old keyframe supports the pose
+BETTER_SUPPORT = 0.01  # within a plausible drift the registrar's pose must lay this much more of the points ...
+BETTER_RMSE_RATIO = 0.9  # ... or as many, this much closer
 CLEAR_SUPPORT = 0.05  # beyond a plausible drift the registrar's pose must lay this much more of the points ...
 CLEAR_RMSE_RATIO = 0.7  # ... or as many, this much closer
 
@@ -45,12 +48,15 @@ class Fit:
     inliers: float  # fraction of the new keyframe's points within SCORE_GATE_M of the old keyframe's
     rmse_m: float  # RMSE of those distances
 
-    def at_least_as_good_as(self, other: "Fit") -> bool:
-        """More support, or the same support (within one point in a thousand) and a fit as close (within 2 %:
-        two right poses of one pair differ by a few millimetres of RMSE)."""
-        if self.inliers > other.inliers + 1e-3:
+    def better_than(self, other: "Fit") -> bool:
+        """``BETTER_SUPPORT`` more of the points, or as much support (within one point in a thousand) at
+        ``BETTER_RMSE_RATIO`` of the other's RMSE or less. The registrar's pose is its GICP optimum on this very
+        pair, so it always fits a little better: a hair's difference (0.565 vs 0.567 support on a VLP-32 pair
+        over relief) is no evidence, and corrections of 0.1 m / 0.6 deg applied on such hairs doubled the drift
+        of a rough-terrain drive (docs/BENCHMARKS_DYNAMIC.md)."""
+        if self.inliers >= other.inliers + BETTER_SUPPORT:
             return True
-        return self.inliers >= other.inliers - 1e-3 and self.rmse_m <= 1.02 * other.rmse_m
+        return self.inliers >= other.inliers - 1e-3 and self.rmse_m <= BETTER_RMSE_RATIO * other.rmse_m
 
     def clearly_better_than(self, other: "Fit") -> bool:
         """The evidence a correction beyond a plausible drift needs: CLEAR_SUPPORT more of the points, or as much
@@ -122,7 +128,7 @@ def judge_correction(old_xyz: np.ndarray, new_xyz: np.ndarray, registrar: np.nda
         return Decision(False, f"registrar off the tracking by {size}, beyond a plausible drift over {distance:.1f} "
                                f"m ({max_m:.2f} m / {max_deg:.2f} deg) without a clearly better fit "
                                f"({_vs(by_registrar, by_tracking)}): tracking kept", dev_m, dev_deg)
-    if not by_registrar.at_least_as_good_as(by_tracking):
-        return Decision(False, f"registrar off the tracking by {size} and fits the keyframes worse "
+    if not by_registrar.better_than(by_tracking):
+        return Decision(False, f"registrar off the tracking by {size} without a better fit of the keyframes "
                                f"({_vs(by_registrar, by_tracking)}): tracking kept", dev_m, dev_deg)
     return Decision(True, f"re-anchored on the registrar by {size}", dev_m, dev_deg)

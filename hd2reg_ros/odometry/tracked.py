@@ -473,14 +473,14 @@ class TrackedOdometry(FrameTracker):
             self.counters["keyframe_check_failures"] += 1
             self._note = f"keyframe check at {new.stamp_ns} failed ({result.reason}): tracking kept"
             return
-        c = self.config.odometry
         tracked = invert(old.T_world) @ new.T_world
         decision = judge_correction(old.xyz, new.xyz, result.T_target_source, tracked, self._limits)
-        if decision.dev_m > 3.0 * c.base_translation_m or decision.dev_deg > 3.0 * c.base_rotation_deg:
-            self.counters["keyframe_disagreements"] += 1
+        disagree = decision.dev_m > self._limits.base_m or decision.dev_deg > self._limits.base_deg
+        self.counters["keyframe_disagreements"] += int(disagree)
         if not decision.apply:
-            self.counters["keyframe_corrections_refused"] += 1
-            self._note = f"keyframe check at {new.stamp_ns}: {decision.why}"
+            if disagree:  # an agreement within noise that the tracking keeps is no news
+                self.counters["keyframe_corrections_refused"] += 1
+                self._note = f"keyframe check at {new.stamp_ns}: {decision.why}"
             return
         # Keyframes chain on the registrar's motion where the evidence prefers it; the map and the current pose
         # move with the correction, rigidly.

@@ -59,10 +59,12 @@ OBJECT_MIN_POINTS = 8
 # this, nothing is set aside (two unrelated scenes of boxes and poles put 55 % there in two box-sized clusters).
 OBJECT_MAX_FRACTION = 0.2
 # ... and only a well-observed overlap sets anything aside: with few visible structure points one object is most
-# of the evidence (two unrelated scenes of car-sized boxes: 232 points, one box 16 % of them; a wrong FPFH pose of
-# a synthetic Avia-like pair slid 14 m along a street, accepted at 500: 637; right poses of the real MulRan
-# keyframes with objects set aside: 894 and more). docs/ACCEPTANCE.md says which split showed what.
-OBJECT_MIN_VISIBLE_POINTS = 800
+# of the evidence (two unrelated scenes of car-sized boxes: 232 points, one box 16 % of them; the real MulRan
+# keyframes: 1000-1800; HDL-64 pairs in heavy synthetic traffic: 670-780).
+OBJECT_MIN_VISIBLE_POINTS = 500
+# An object stands on the ground: its bottom within this of the lowest ground point within the pad around it.
+OBJECT_MAX_LIFT_M = 1.0
+OBJECT_GROUND_PAD_M = 2.0
 
 _NAN = float("nan")
 
@@ -198,8 +200,8 @@ class ObjectSize:
         return cls(config.acceptance.object_max_extent_m, config.acceptance.object_max_height_m)
 
 
-def object_clusters(points: np.ndarray, violating: np.ndarray, link_m: float,
-                    size: ObjectSize) -> tuple[np.ndarray, int]:
+def object_clusters(points: np.ndarray, violating: np.ndarray, link_m: float, size: ObjectSize,
+                    ground: np.ndarray) -> tuple[np.ndarray, int]:
     """Which violations belong to object-sized objects of the source, and how many such objects.
 
     The violations are clustered (points within ``link_m`` of each other); a cluster is an object that moved when
@@ -208,9 +210,12 @@ def object_clusters(points: np.ndarray, violating: np.ndarray, link_m: float,
     pole's points are a voxel apart, a car under a tree's canopy has a gap below it), is no taller than
     ``size.max_height_m``: the target may have seen through only the lower part of a pole or a trunk. Where the source saw a car that had left when the target scanned, the car lies
     in space the target saw through: an object no wider and no taller than a vehicle. A wrong pose puts walls,
-    poles and trees there: long or tall objects, whose violations count.
+    poles and trees there: long or tall objects, whose violations count. And what moves stands on the ground:
+    the object's bottom must lie within ``OBJECT_MAX_LIFT_M`` of the source's ground under and around it (a piece
+    of facade 6 m up that a wrong pose slid into seen-through space is not a car).
 
-    points: (N, 3) the source's structure points in the target frame; violating: (K,) indices into them.
+    points: (N, 3) the source's structure points in the target frame; violating: (K,) indices into them; ground:
+    (G, 3) the source's other (horizontal-surface) points in the target frame.
     Returns ((K,) bool: set aside, count of objects set aside)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -232,6 +237,10 @@ def object_clusters(points: np.ndarray, violating: np.ndarray, link_m: float,
         pad = 0.5 * link_m
         over = np.all((points[:, :2] >= lo - pad) & (points[:, :2] <= hi + pad), axis=1)
         bottom, top = _column(np.sort(points[over, 2]), v[member, 2].min(), v[member, 2].max(), pad)
+        around = np.all((ground[:, :2] >= lo - OBJECT_GROUND_PAD_M) & (ground[:, :2] <= hi + OBJECT_GROUND_PAD_M),
+                        axis=1)
+        if not around.any() or bottom - ground[around, 2].min() > OBJECT_MAX_LIFT_M:
+            continue
         if top - bottom <= size.max_height_m:
             moved |= member
             count += 1
@@ -288,7 +297,8 @@ def alignment_evidence(tree, warped: np.ndarray, gate: float, target_normals: np
             visible_overlap = float(inside[visible_structure].mean())
             structure_idx = np.flatnonzero(structure)
             violating = np.flatnonzero((through & visible_structure)[structure_idx])
-            moved, clusters = object_clusters(warped[structure_idx], violating, 2.0 * gate, objects)
+            moved, clusters = object_clusters(warped[structure_idx], violating, 2.0 * gate, objects,
+                                              warped[~structure])
             if moved.sum() > OBJECT_MAX_FRACTION * visible_points or visible_points < OBJECT_MIN_VISIBLE_POINTS:
                 moved, clusters = np.zeros_like(moved), 0
             violation_all = len(violating) / visible_points

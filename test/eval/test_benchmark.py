@@ -30,7 +30,7 @@ def test_real_data_is_an_argument_not_a_path_beside_the_clone(tmp_path):
 def test_tables_round_trip_through_json_and_render(tmp_path):
     row = {"sequence": "seed 1", "feed": "every 5th", "method": OURS, "strategy": "tracked", "drift_t_pct": 0.5,
            "drift_r_deg_per_100m": 1.0, "drift_lengths_m": [10, 80], "ate_m": 0.1, "mean_ms": 70.0, "p95_ms": 90.0,
-           "bad_steps": 0, "registrar_calls": 3, "status": "ok/track 9"}
+           "bad_steps": 0, "bad_steps_any": 1, "registrar_calls": 3, "status": "ok/track 9"}
     peer = {**row, "method": "KISS-ICP", "strategy": "", "registrar_calls": None, "status": ""}
     pair = {"sequence": "seed 1", "method": OURS, "pairs": 3, "rr": 1.0, "rre_deg_mean": 0.3, "rte_m_mean": 0.06,
             "rre_deg_median": 0.2, "rte_m_median": 0.05, "mean_ms": 900.0, "failures_reported": 0}
@@ -41,8 +41,8 @@ def test_tables_round_trip_through_json_and_render(tmp_path):
     text = out.read_text()
     assert text == tables.markdown("hd2reg benchmark --test") + "\n"
     assert "| seed 1 | every 5th | HD2Reg (paper: SVD) | tracked | 0.50 |" in text and "(50 frames each)" in text
-    assert "| 70 | 90 | 0 | 3 | ok/track 9 |" in text
-    assert "| seed 1 | every 5th | KISS-ICP | - | 0.50 |" in text and "| 70 | 90 | 0 | - |  |" in text
+    assert "| 70 | 90 | 0 | 1 | 3 | ok/track 9 |" in text
+    assert "| seed 1 | every 5th | KISS-ICP | - | 0.50 |" in text and "| 70 | 90 | 0 | 1 | - |  |" in text
 
 
 def test_the_acceptance_table_is_embedded_when_docs_have_it(tmp_path):

@@ -295,18 +295,23 @@ def _box_surface(centre, size, step: float = 0.3) -> tuple[np.ndarray, np.ndarra
     return np.vstack(pts), np.vstack(nrm)
 
 
-@pytest.mark.parametrize("size, set_aside", [((4.5, 1.8, 1.5), True),    # a car that drove off
-                                             ((0.6, 0.6, 1.8), True),    # a pedestrian
-                                             ((12.0, 0.3, 3.0), False),  # a wall put where the target saw through
-                                             ((0.6, 0.6, 6.0), False)])  # a pole seen through below 2 m: 6 m tall
-def test_a_moving_car_in_the_overlap_does_not_fail_the_free_space_test(size, set_aside):
+@pytest.mark.parametrize("size, lift, set_aside", [((4.5, 1.8, 1.5), 0.0, True),    # a car that drove off
+                                                   ((0.6, 0.6, 1.8), 0.0, True),    # a pedestrian
+                                                   ((12.0, 0.3, 3.0), 0.0, False),  # a wall where the target saw through
+                                                   ((0.6, 0.6, 6.0), 0.0, False),   # a pole seen through below 2 m
+                                                   ((4.5, 1.8, 1.5), 1.5, False)])  # car-sized, 1.7 m up
+def test_a_moving_car_in_the_overlap_does_not_fail_the_free_space_test(size, lift, set_aside):
     # The target saw a wall 12 m ahead and nothing in front of it; the source, at the right pose, also saw an
-    # object 6 m ahead that had gone when the target scanned. A car-sized cluster is set aside as an object that
-    # moved; a wall or a pole in that space is not: that is how a wrong pose looks.
+    # object 6 m ahead, standing on the road, that had gone when the target scanned. A car-sized cluster is set
+    # aside as an object that moved; a wall or a pole in that space is not, nor the same box 1.7 m off the
+    # road: that is how a wrong pose looks.
     target = _wall_scan(12.0)
-    obj, obj_normals = _box_surface((6.0, 0.5, 0.0), size)
-    source = np.vstack([target, obj])
-    normals = np.vstack([np.tile([1.0, 0.0, 0.0], (len(target), 1)), obj_normals])
+    obj, obj_normals = _box_surface((6.0, 0.5, lift), size)
+    gx, gy = np.meshgrid(np.arange(2.0, 12.0, 0.5), np.arange(-6.0, 6.0, 0.5))  # the road the object stands on
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -size[2] / 2 - 0.2)])
+    source = np.vstack([target, obj, ground])
+    normals = np.vstack([np.tile([1.0, 0.0, 0.0], (len(target), 1)), obj_normals,
+                         np.tile([0.0, 0.0, 1.0], (len(ground), 1))])
     tree = cKDTree(target)
     wall_normals = np.tile([1.0, 0.0, 0.0], (len(target), 1))
     cfg = Config()
