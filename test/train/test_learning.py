@@ -13,7 +13,7 @@ from hd2reg_ros.train.pair_sample import PairSample
 from hd2reg_ros.train.synthetic_pairs import SyntheticPairDataset
 from hd2reg_ros.train.validate import validate
 
-MAX_STEPS = 100
+MAX_STEPS = 200
 
 
 def small_pair() -> PairSample:
