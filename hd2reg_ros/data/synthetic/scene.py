@@ -724,13 +724,9 @@ def _dense_vegetation(builder: _MeshBuilder, layout: _Layout, rng: np.random.Gen
                              rng.uniform(0.5, 0.9), 0.6)
                 s += run + rng.uniform(15.0, 50.0)
         elif style == "suburban":
-            for s in np.arange(0.0, length, 3.0):
-                if rng.random() < 0.6:
-                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + rng.uniform(1.0, 4.5)))
-                    _bush(builder, layout, rng, xy)
-                if rng.random() < 0.3:
-                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + rng.uniform(1.5, 4.5)))
-                    _tree(builder, layout, rng, xy, size=rng.uniform(0.6, 1.1))
+            _bushes_and_trees(builder, layout, rng, length, side,
+                              0.6, lambda: edge + rng.uniform(1.0, 4.5),
+                              0.3, lambda: edge + rng.uniform(1.5, 4.5), lambda: rng.uniform(0.6, 1.1))
             s = rng.uniform(0.0, 20.0)
             while s < length:
                 run = rng.uniform(8.0, 30.0)
@@ -744,21 +740,26 @@ def _dense_vegetation(builder: _MeshBuilder, layout: _Layout, rng: np.random.Gen
                 _lumpy_hedge(builder, layout, rng, s, min(s + run, length), side * (edge + rng.uniform(1.5, 4.0)),
                              side, rng.uniform(1.2, 2.5), rng.uniform(0.8, 1.5))
                 s += run + rng.uniform(5.0, 40.0)
-            for s in np.arange(0.0, length, 3.0):  # thickets and tree lines
-                if rng.random() < 0.6:
-                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + 1.0 + rng.exponential(4.0)))
-                    _bush(builder, layout, rng, xy)
-                if rng.random() < 0.45:
-                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + 3.0 + rng.exponential(6.0)))
-                    _tree(builder, layout, rng, xy, size=rng.uniform(0.8, 1.4))
+            _bushes_and_trees(builder, layout, rng, length, side,  # thickets and tree lines
+                              0.6, lambda: edge + 1.0 + rng.exponential(4.0),
+                              0.45, lambda: edge + 3.0 + rng.exponential(6.0), lambda: rng.uniform(0.8, 1.4))
         else:  # campus
-            for s in np.arange(0.0, length, 3.0):
-                if rng.random() < 0.55:
-                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + rng.uniform(0.5, 2.0)))
-                    _bush(builder, layout, rng, xy)
-                if rng.random() < 0.25:
-                    xy, _ = layout.frame(s + rng.uniform(0, 3), side * (edge + rng.uniform(1.0, 2.0)))
-                    _tree(builder, layout, rng, xy, size=rng.uniform(0.5, 0.9))
+            _bushes_and_trees(builder, layout, rng, length, side,
+                              0.55, lambda: edge + rng.uniform(0.5, 2.0),
+                              0.25, lambda: edge + rng.uniform(1.0, 2.0), lambda: rng.uniform(0.5, 0.9))
+
+
+def _bushes_and_trees(builder: _MeshBuilder, layout: _Layout, rng: np.random.Generator, length: float, side: float,
+                      bush_p: float, bush_lateral, tree_p: float, tree_lateral, tree_size) -> None:
+    """Every 3 m along one side: a bush with probability ``bush_p`` and a tree with ``tree_p``, their lateral
+    offsets and the tree's size drawn by the callables (in this order, so a world's draws do not change)."""
+    for s in np.arange(0.0, length, 3.0):
+        if rng.random() < bush_p:
+            xy, _ = layout.frame(s + rng.uniform(0, 3), side * bush_lateral())
+            _bush(builder, layout, rng, xy)
+        if rng.random() < tree_p:
+            xy, _ = layout.frame(s + rng.uniform(0, 3), side * tree_lateral())
+            _tree(builder, layout, rng, xy, size=tree_size())
 
 
 def build_scene(rng: np.random.Generator, style: str, path_xy: np.ndarray, flat_ground: bool = False,
