@@ -58,7 +58,7 @@ from ..registration.preprocess import CleanedCloud
 from ..registration.result import RegistrationResult
 from . import gate
 from .deskew import Deskew
-from .keyframe_evidence import CorrectionLimits, judge_correction
+from .keyframe_evidence import CorrectionLimits, Decision, judge_correction
 from .local_map import LocalMap, first_motion
 from .motion_model import MotionModel, deviation
 from .odometry import BRIDGED, INIT, LOST, OK, FrameTracker, OdometryStep, PreparedRegistrar
@@ -435,12 +435,18 @@ class TrackedOdometry(FrameTracker):
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="hd2reg-keyframe-check")
         return self._pool
 
-    def _check(self, new: _Keyframe, old: _Keyframe) -> tuple[Any, RegistrationResult]:
-        guess = invert(old.T_world) @ new.T_world if self.config.odometry.use_prior_as_initial_guess else None
+    def _check(self, new: _Keyframe, old: _Keyframe) -> tuple[Any, RegistrationResult, Decision | None]:
+        """The registrar's keyframe motion and the evidence's decision on it (both poses are final when a check is
+        submitted, so the worker scores them: the tracking thread only applies the outcome)."""
+        tracked = invert(old.T_world) @ new.T_world
+        guess = tracked if self.config.odometry.use_prior_as_initial_guess else None
         self._features(old)
         with self._lock:
             prepared = self.registrar.prepare(new.xyz)
-            return prepared, self.registrar.register_prepared(prepared, old.prepared, guess)
+            result = self.registrar.register_prepared(prepared, old.prepared, guess)
+        decision = judge_correction(old.xyz, new.xyz, result.T_target_source, tracked, self._limits) \
+            if result.success else None
+        return prepared, result, decision
 
     def _collect(self, block: bool) -> None:
         """Apply a finished (``block``: the running) keyframe check; never while a large correction waits for its
@@ -459,10 +465,11 @@ class TrackedOdometry(FrameTracker):
             self._pending = None
             future.result()
 
-    def _apply_check(self, new: _Keyframe, old: _Keyframe, outcome: tuple[Any, RegistrationResult]) -> None:
-        """Compare the registrar's keyframe motion with the tracked one; correct the tracking only when the
-        evidence prefers the registrar's (:func:`.keyframe_evidence.judge_correction`)."""
-        prepared, result = outcome
+    def _apply_check(self, new: _Keyframe, old: _Keyframe,
+                     outcome: tuple[Any, RegistrationResult, Decision | None]) -> None:
+        """Apply a keyframe check: correct the tracking only when the evidence prefers the registrar's motion
+        (:func:`.keyframe_evidence.judge_correction`, scored by ``_check``)."""
+        prepared, result, decision = outcome
         self.counters["registrar_calls"] += 1
         self.counters["keyframe_checks"] += 1
         if old is not self._kf:  # re-localised meanwhile: that keyframe is newer and placed by the registrar
@@ -473,8 +480,6 @@ class TrackedOdometry(FrameTracker):
             self.counters["keyframe_check_failures"] += 1
             self._note = f"keyframe check at {new.stamp_ns} failed ({result.reason}): tracking kept"
             return
-        tracked = invert(old.T_world) @ new.T_world
-        decision = judge_correction(old.xyz, new.xyz, result.T_target_source, tracked, self._limits)
         disagree = decision.dev_m > self._limits.base_m or decision.dev_deg > self._limits.base_deg
         self.counters["keyframe_disagreements"] += int(disagree)
         if not decision.apply:
