@@ -51,9 +51,9 @@ class Fit:
     def better_than(self, other: "Fit") -> bool:
         """``BETTER_SUPPORT`` more of the points, or as much support (within one point in a thousand) at
         ``BETTER_RMSE_RATIO`` of the other's RMSE or less. The registrar's pose is its GICP optimum on this very
-        pair, so it always fits a little better: a hair's difference (0.565 vs 0.567 support on a VLP-32 pair
-        over relief) is no evidence, and corrections of 0.1 m / 0.6 deg applied on such hairs doubled the drift
-        of a rough-terrain drive (docs/BENCHMARKS_DYNAMIC.md)."""
+        pair, so it always fits a little better: a hair's difference in support is no evidence, and corrections
+        of a few tenths of a degree applied on such hairs raised the drift of a rough-terrain drive well above
+        the tracking's own (docs/BENCHMARKS.md, traffic + relief rows)."""
         if self.inliers >= other.inliers + BETTER_SUPPORT:
             return True
         return self.inliers >= other.inliers - 1e-3 and self.rmse_m <= BETTER_RMSE_RATIO * other.rmse_m
