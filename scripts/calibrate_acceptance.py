@@ -157,6 +157,34 @@ def livox_pairs(seeds, split: str, frames: int, per_world: int, preprocess):
             yield f"{split}/turned/{seed}/{n}", meta, pair.source, pair.target, pair.T_target_source
 
 
+def traffic_pairs(seeds, split: str, frames: int, per_world: int, preprocess):
+    """Yield (key, meta, source, target, T_gt) of KITTI-protocol pairs in worlds that move and are not flat
+    (``DYNAMIC_WORLD``: traffic, rough terrain, dense vegetation, vibration), one per seed, the sensors and styles
+    of ``world_recipe``; every scan is cast with the actors where they are at its time."""
+    from hd2reg_ros.data.synthetic.world import DYNAMIC_WORLD
+
+    for k, seed in enumerate(seeds):
+        sensor, style = world_recipe(k, seed)
+        world = SyntheticWorld(seed, style=style, sensor=sensor, length_m=SyntheticWorld.length_for_frames(frames),
+                               **DYNAMIC_WORLD)
+        rng = np.random.default_rng([seed, 13])
+        poses, times_ns = world.trajectory(frames, rng)
+        traffic = world.traffic_for(poses, times_ns, rng)
+        pairs = kitti_pair_indices(poses[:, :3, 3])
+        if len(pairs) > per_world:
+            pairs = [pairs[int(i)] for i in np.linspace(0, len(pairs) - 1, per_world).round()]
+
+        def scan(f: int) -> np.ndarray:
+            xyz = world.scan_labelled(poses[f], np.random.default_rng([seed, 14, f]), traffic, times_ns[f] * 1e-9)[0]
+            return clean_cloud(xyz, preprocess).xyz
+
+        for i, j in pairs:  # target i, source j
+            T_gt = invert(poses[i]) @ poses[j]
+            meta = dict(split=split, kind="traffic", seed=seed, sensor=sensor, style=style,
+                        distance_m=float(np.linalg.norm(T_gt[:3, 3])))
+            yield f"{split}/traffic/{seed}/{i}-{j}", meta, scan(j), scan(i), T_gt
+
+
 def _interleave(lists: list[list]) -> list:
     """Round robin: [a0, b0, c0, a1, b1, a2, ...]."""
     return [lst[n] for n in range(max(map(len, lists), default=0)) for lst in lists if n < len(lst)]
@@ -345,8 +373,8 @@ def table(rows: list[dict], config: Config) -> list[dict]:
     out = []
     groups = (("calibration", "kitti"), ("calibration", "hard"), ("calibration", "cross"), ("calibration", "turned"),
               ("real", "real"), ("real", "cross"), ("real", "traffic"), ("real", "livox"), ("validation", "traffic"),
-              ("validation", "livox"), ("report", "kitti"), ("report", "hard"), ("report", "cross"),
-              ("report", "turned"))
+              ("validation", "livox"), ("calibration", "traffic"), ("report", "kitti"), ("report", "hard"),
+              ("report", "cross"), ("report", "turned"), ("report", "traffic"))
     for backend in BACKENDS:
         for split, kind in groups:
             sel = [r for r in rows if r["backend"] == backend and r["split"] == split and r["kind"] == kind]
@@ -408,7 +436,10 @@ def markdown(tab: list[dict], config: Config, rows: list[dict], chosen: dict, pn
               "fewer than 800 structure points are visible: `acceptance.object_clusters`): a car that drove off "
               "between the scans is such a cluster, a wall or a pole put into seen-through space by a wrong pose "
               "is not. The evidence keeps both figures (`free_space_violation`, `free_space_violation_all`). "
-              "`traffic` = consecutive real MulRan Riverside02 keyframes (Ouster OS1-64, urban road with traffic), "
+              "`traffic` = in the synthetic splits, KITTI-protocol pairs of worlds with traffic, rough terrain, dense "
+              "vegetation and vibration (`hd2reg synth --dynamic`, the first `--traffic-worlds` seeds of a split); "
+              "in `real` / `validation`, consecutive real MulRan Riverside02 keyframes (Ouster OS1-64, urban road "
+              "with traffic), "
               "`livox` = real HKU main-building Livox Avia keyframes 12 apart (hand-held, turned up to ~75 deg), "
               "ICP-confirmed pairs only; the first half of each set is in split `real` (calibration), the second "
               "half in `validation` (reported, never tuned on). The 800-point floor was raised from 500 after the "
@@ -547,6 +578,8 @@ def main() -> None:
     ap.add_argument("--cross-per-world", type=int, default=2)
     ap.add_argument("--turned-worlds", type=int, default=8, help="Livox-style worlds per split (0 = none)")
     ap.add_argument("--turned-per-world", type=int, default=8, help="Livox-protocol pairs per such world")
+    ap.add_argument("--traffic-worlds", type=int, default=6, help="worlds with traffic and relief per split (0 = "
+                                                                  "none; --kitti-per-world pairs each)")
     ap.add_argument("--max-pairs", type=int, default=0, help="cap on pairs per split (0 = all)")
     ap.add_argument("--margin", type=float, default=0.2, help="relative margin of a chosen threshold")
     ap.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
@@ -569,6 +602,9 @@ def main() -> None:
                                   args.cross_per_world, base.preprocess, args.max_pairs)
                   for name, seeds in (("calibration", CALIBRATION_SEEDS), ("report", REPORT_SEEDS))]
         splits += [livox_pairs(seeds[:args.turned_worlds], name, args.frames, args.turned_per_world, base.preprocess)
+                   for name, seeds in (("calibration", CALIBRATION_SEEDS), ("report", REPORT_SEEDS))]
+        splits += [traffic_pairs(seeds[:args.traffic_worlds], name, args.frames, args.kitti_per_world,
+                                 base.preprocess)
                    for name, seeds in (("calibration", CALIBRATION_SEEDS), ("report", REPORT_SEEDS))]
         register_all(_alternate(splits), registrars, cache, cache_path)
     rows = [r for r in cache.values() if r["backend"] in args.backends]
