@@ -40,14 +40,18 @@ def test_a_tracking_jump_is_corrected_when_the_registrar_fits_clearly_better(key
     assert decision.apply and "clearly better" in decision.why
 
 
-def test_a_plausible_drift_is_corrected_when_the_registrar_fits_better(keyframes):
+def test_a_plausible_drift_is_corrected_half_way(keyframes):
+    # Two estimates of the keyframe motion within a plausible drift of each other: fused, the correction applied
+    # at odometry.keyframe_correction_gain (repeated checks converge on a persistent drift).
     old, new, truth = keyframes
     decision = judge_correction(old, new, truth, offset(truth, [0.0, 0.3, 0.0]), LIMITS)
-    assert decision.apply and decision.why.startswith("re-anchored on the registrar by 0.30 m")
+    assert decision.apply and decision.gain == Config().odometry.keyframe_correction_gain == 0.5
+    assert decision.why == "re-anchored 50% of the way to the registrar's 0.30 m / 0.00 deg"
 
 
-def test_a_registrar_result_that_fits_no_better_is_not_applied(keyframes):
-    # Both within a plausible drift of each other, the registrar's off by 0.3 m: it fits worse, the tracking stays.
+def test_a_registrar_result_the_tracking_fits_clearly_better_is_not_applied(keyframes):
+    # Within a plausible drift of each other, the registrar's 0.3 m off: the tracked pose fits the pair clearly
+    # better (RMSE), so nothing is fused.
     old, new, truth = keyframes
     decision = judge_correction(old, new, offset(truth, [0.0, 0.3, 0.0]), truth, LIMITS)
-    assert not decision.apply and "without a better fit" in decision.why
+    assert not decision.apply and "the tracking fits the keyframes clearly better" in decision.why

@@ -122,17 +122,18 @@ def test_a_planted_wrong_keyframe_correction_is_not_applied(world):
     odom = TrackedOdometry(GroundTruthRegistrar(world, cfg, plant=planted), cfg)
     steps = run(odom, world)
     assert odom.counters["keyframe_disagreements"] == odom.counters["keyframe_corrections_refused"] == 3
-    assert odom.counters["keyframe_corrections"] == 0 and odom.counters["keyframe_correction_max_m"] == 0.0
+    # Only the first motion's check (right, millimetres from the tracking) may correct anything.
+    assert odom.counters["keyframe_corrections"] <= 1 and odom.counters["keyframe_correction_max_m"] < 0.01
     told = [s for s in steps.values() if "tracking kept" in s.reason]
     assert len(told) == 3 and all("registrar off the tracking by 1.30 m" in s.reason for s in told)
-    assert not any(s.correction for s in steps.values())
+    assert all("0.00 m" in s.correction for s in steps.values() if s.correction)
     assert max(error(world, steps, i)[0] for i in steps) < 0.05  # the poses stay the tracking's, right
 
 
 def test_a_small_right_correction_is_applied_and_told_by_the_step(world):
     # The tracking is pushed 0.25 m sideways once (a scan mis-registered inside the gate's tolerance); the next
-    # keyframe check, right, fits the pair better and is within a plausible drift: applied, counted with its size,
-    # and the step that follows says it was corrected.
+    # keyframe check, right, is within a plausible drift: half of it applied (odometry.keyframe_correction_gain),
+    # counted with its size, and the step that follows says it was corrected.
     cfg = config(**{"odometry.keyframe_distance_m": 4.0})
     odom = TrackedOdometry(GroundTruthRegistrar(world, cfg), cfg)
     _, poses, stamps = world
@@ -146,10 +147,10 @@ def test_a_small_right_correction_is_applied_and_told_by_the_step(world):
             odom._last_pose = shift @ odom._last_pose
             odom.map.transform(shift)
     odom.close()
-    corrected = [i for i, s in steps.items() if "re-anchored on the registrar by 0.2" in s.correction]
+    corrected = [i for i, s in steps.items() if "50% of the way to the registrar's 0.2" in s.correction]
     assert len(corrected) == 1 and corrected[0] > 5 and steps[corrected[0]].status == OK
     assert 0.15 < odom.counters["keyframe_correction_max_m"] < 0.35
-    assert error(world, steps, FRAMES - 1)[0] < 0.1
+    assert error(world, steps, FRAMES - 1)[0] < 0.15  # the 0.25 m shift halved (and less after later checks)
 
 
 def test_a_short_gap_is_tracked_and_checked_by_the_registrar_at_once(world):

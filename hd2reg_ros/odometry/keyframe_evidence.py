@@ -4,19 +4,21 @@ At a keyframe the registrar measures the motion R = T_old_new between the previo
 tracking has its own, M = inv(T_world_old) @ T_world_new. They rarely agree to the millimetre, and neither is
 right by rank: the registrar's GICP on a ~20 m pair is usually the more accurate, but on relief and sparse rings it
 can settle 1.3 m off in z and 2.4 deg in pitch with every acceptance test passed (the issue's VLP-32 drive over
-undulating terrain: four such corrections, each published as a jump). So the correction is applied only when
+undulating terrain: four such corrections, each published as a jump). So the two estimates are weighed:
 
 - both poses are scored on the same points: the new keyframe's points within a gate of the old keyframe's, and
-  their RMSE (a registrar result that only its own GICP optimum supports loses to a tracked pose that fits the
-  pair better);
+  their RMSE;
 - within a plausible tracking drift (``|R - M|`` within three results' noise, 3x ``base_translation_m`` /
   ``base_rotation_deg``, plus ``keyframe_correction_max_pct`` % of the keyframes' distance in translation and
   ``keyframe_correction_max_deg_per_m`` per metre in rotation: local-map tracking drifts about 1 % on the
-  benchmark's drives) R is applied when it fits better than M (``Fit.better_than``: by a margin, since R is its
-  own GICP optimum on this pair);
-- beyond it, only when R fits clearly better (``Fit.clearly_better_than``): a tracking that jumped (a kidnapped
-  or mis-stamped scan that ICP absorbed) is caught, a registrar result off by a metre in z on relief is not
-  applied.
+  benchmark's drives) they are fused: ``keyframe_correction_gain`` of the way from M to R (neither is right by
+  rank: on a static town the registrar removes the tracking's drift, on relief with a sparse sensor its pitch is
+  the worse of the two; repeated checks converge on a persistent drift, a single bad one moves the track half as
+  far); unless the tracked pose fits the pair clearly better (``Fit.clearly_better_than``), then M stays;
+- beyond it, R is applied in full only when it fits clearly better: a tracking that jumped (a kidnapped or
+  mis-stamped scan that ICP absorbed) is caught, a registrar result off by a metre in z on relief is not applied.
+  The nearest-neighbour score cannot rank poses a few tenths of a degree apart (the registrar's GICP is finer),
+  which is why it only vetoes or confirms large differences.
 
 A refused correction changes nothing and is counted with its size; an applied one is counted with its size and
 told by the next step (``OdometryStep.correction``).
@@ -35,9 +37,7 @@ from .motion_model import deviation
 
 SCORE_VOXEL_M = 0.5  # both keyframes at this voxel before scoring (the tracking map's scale)
 SCORE_GATE_M = 1.0  # a new-keyframe point within this of the old keyframe supports the pose
-BETTER_SUPPORT = 0.01  # within a plausible drift the registrar's pose must lay this much more of the points ...
-BETTER_RMSE_RATIO = 0.9  # ... or as many, this much closer
-CLEAR_SUPPORT = 0.05  # beyond a plausible drift the registrar's pose must lay this much more of the points ...
+CLEAR_SUPPORT = 0.05  # a pose that fits clearly better lays this much more of the points ...
 CLEAR_RMSE_RATIO = 0.7  # ... or as many, this much closer
 
 
@@ -48,19 +48,9 @@ class Fit:
     inliers: float  # fraction of the new keyframe's points within SCORE_GATE_M of the old keyframe's
     rmse_m: float  # RMSE of those distances
 
-    def better_than(self, other: "Fit") -> bool:
-        """``BETTER_SUPPORT`` more of the points, or as much support (within one point in a thousand) at
-        ``BETTER_RMSE_RATIO`` of the other's RMSE or less. The registrar's pose is its GICP optimum on this very
-        pair, so it always fits a little better: a hair's difference in support is no evidence, and corrections
-        of a few tenths of a degree applied on such hairs raised the drift of a rough-terrain drive well above
-        the tracking's own (docs/BENCHMARKS.md, traffic + relief rows)."""
-        if self.inliers >= other.inliers + BETTER_SUPPORT:
-            return True
-        return self.inliers >= other.inliers - 1e-3 and self.rmse_m <= BETTER_RMSE_RATIO * other.rmse_m
-
     def clearly_better_than(self, other: "Fit") -> bool:
-        """The evidence a correction beyond a plausible drift needs: CLEAR_SUPPORT more of the points, or as much
-        support at CLEAR_RMSE_RATIO of the other's RMSE or less."""
+        """``CLEAR_SUPPORT`` more of the points, or as much support at ``CLEAR_RMSE_RATIO`` of the other's RMSE or
+        less: what a correction beyond a plausible drift needs, and what vetoes a plausible one."""
         if self.inliers >= other.inliers + CLEAR_SUPPORT:
             return True
         return self.inliers >= other.inliers - 1e-3 and self.rmse_m <= CLEAR_RMSE_RATIO * other.rmse_m
@@ -80,11 +70,13 @@ class CorrectionLimits:
     base_deg: float
     pct: float
     deg_per_m: float
+    gain: float = 1.0  # fraction of a plausible correction applied
 
     @classmethod
     def of(cls, config: OdometryConfig) -> "CorrectionLimits":
         return cls(3.0 * config.base_translation_m, 3.0 * config.base_rotation_deg,
-                   config.keyframe_correction_max_pct, config.keyframe_correction_max_deg_per_m)
+                   config.keyframe_correction_max_pct, config.keyframe_correction_max_deg_per_m,
+                   config.keyframe_correction_gain)
 
 
 @dataclass
@@ -93,6 +85,7 @@ class Decision:
     why: str  # what the step's reason tells
     dev_m: float
     dev_deg: float
+    gain: float = 1.0  # the fraction of the correction to apply (``scale_motion``)
 
 
 def fit(tree: cKDTree, new_points: np.ndarray, T_old_new: np.ndarray) -> Fit:
@@ -128,7 +121,8 @@ def judge_correction(old_xyz: np.ndarray, new_xyz: np.ndarray, registrar: np.nda
         return Decision(False, f"registrar off the tracking by {size}, beyond a plausible drift over {distance:.1f} "
                                f"m ({max_m:.2f} m / {max_deg:.2f} deg) without a clearly better fit "
                                f"({_vs(by_registrar, by_tracking)}): tracking kept", dev_m, dev_deg)
-    if not by_registrar.better_than(by_tracking):
-        return Decision(False, f"registrar off the tracking by {size} without a better fit of the keyframes "
-                               f"({_vs(by_registrar, by_tracking)}): tracking kept", dev_m, dev_deg)
-    return Decision(True, f"re-anchored on the registrar by {size}", dev_m, dev_deg)
+    if by_tracking.clearly_better_than(by_registrar):
+        return Decision(False, f"registrar off the tracking by {size} and the tracking fits the keyframes clearly "
+                               f"better ({_vs(by_registrar, by_tracking)}): tracking kept", dev_m, dev_deg)
+    gain = limits.gain
+    return Decision(True, f"re-anchored {gain:.0%} of the way to the registrar's {size}", dev_m, dev_deg, gain)

@@ -31,10 +31,11 @@ as the ``every_frame`` :class:`~.odometry.Odometry`; ``OdometryStep.path`` says 
 
 Keyframes (every ``keyframe_distance_m`` of travel, ``keyframe_rotation_deg`` of rotation or
 ``keyframe_interval_sec``): the registrar registers the new keyframe onto the previous one and compares with the
-tracked motion between them. Neither side is trusted by rank (:mod:`.keyframe_evidence`): the registrar's result
-corrects the tracking only when it is a plausible drift (3x ``base_translation_m`` / ``base_rotation_deg`` plus
-``keyframe_correction_max_pct`` % of the keyframes' distance, ``keyframe_correction_max_deg_per_m``) and fits the
-keyframe pair at least as well as the tracked motion. Applied, the keyframe re-anchors on it, moving the current
+tracked motion between them. Neither side is trusted by rank (:mod:`.keyframe_evidence`): within a plausible
+drift (3x ``base_translation_m`` / ``base_rotation_deg`` plus ``keyframe_correction_max_pct`` % of the keyframes'
+distance, ``keyframe_correction_max_deg_per_m``) the two are fused, ``keyframe_correction_gain`` of the way to the
+registrar's, unless the tracked motion fits the keyframe pair clearly better; beyond it the registrar's applies only
+when it fits clearly better (a jump the tracking absorbed). Applied, the keyframe re-anchors, moving the current
 pose and the map by the same rigid correction, and the next published step says so (``OdometryStep.correction``);
 refused, nothing changes and the next step's reason tells why. Disagreements beyond three results' noise,
 corrections (with the largest size) and refusals are counted; a failed check is counted and changes nothing.
@@ -53,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from ..config import Config
-from ..geometry.se3 import invert, rotation_angle_deg
+from ..geometry.se3 import invert, rotation_angle_deg, scale_motion
 from ..registration.preprocess import CleanedCloud
 from ..registration.result import RegistrationResult
 from . import gate
@@ -487,9 +488,10 @@ class TrackedOdometry(FrameTracker):
                 self.counters["keyframe_corrections_refused"] += 1
                 self._note = f"keyframe check at {new.stamp_ns}: {decision.why}"
             return
-        # Keyframes chain on the registrar's motion where the evidence prefers it; the map and the current pose
-        # move with the correction, rigidly.
-        correction = old.T_world @ result.T_target_source @ invert(new.T_world)
+        # The map and the current pose move with the correction, rigidly. The fraction is taken in the new keyframe's frame (D: from its tracked pose to the registrar's), not of
+        # the world-frame correction, whose translation carries the lever arm of a rotation about the origin.
+        D = invert(invert(old.T_world) @ new.T_world) @ result.T_target_source
+        correction = new.T_world @ scale_motion(D, decision.gain) @ invert(new.T_world)
         new.T_world = correction @ new.T_world
         last_ns, T_last = self._last
         self._last = (last_ns, correction @ T_last)
