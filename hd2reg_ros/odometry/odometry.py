@@ -78,7 +78,7 @@ class OdometryStep:
     # Registrar calls counted while adding this frame (FrameTracker.add, from ``counters``; an async keyframe
     # check counts at the frame that applies its result).
     registrar_calls: int = 0
-    correction: str = ""  # a keyframe correction applied at this step, e.g. "keyframe 123: 0.12 m / 0.3 deg"
+    correction: str = ""  # the keyframe correction applied since the last step (what, how large), or ""
 
 
 @dataclass
