@@ -88,7 +88,7 @@ register_node:
       keyframe_interval_sec: 5.0
       keyframe_correction_max_pct: 3.0        # a keyframe check corrects a plausible drift only, by evidence
       keyframe_correction_max_deg_per_m: 0.05
-      keyframe_correction_gain: 0.5           # fraction of a plausible correction applied
+      keyframe_correction_gain: 0.0           # fraction of a plausible correction applied (0: the tracking's)
       keyframe_check: async
       max_speed_mps: 50.0
       max_angular_rate_dps: 90.0

@@ -113,10 +113,11 @@ class OdometryConfig(_Section):
                                                "tracked one (odometry/keyframe_evidence.py) [%]")
     keyframe_correction_max_deg_per_m: float = Field(0.05, ge=0.0, description="tracked: ... and this rotation "
                                                      "per metre between the keyframes [deg/m]")
-    keyframe_correction_gain: float = Field(0.5, ge=0.0, le=1.0, description="tracked: the fraction of such a "
+    keyframe_correction_gain: float = Field(0.0, ge=0.0, le=1.0, description="tracked: the fraction of such a "
                                             "plausible correction applied (two estimates of the keyframe motion "
                                             "fused: 1 chains the keyframes on the registrar, 0 keeps the "
-                                            "tracking; repeated checks converge on a persistent drift)")
+                                            "tracking and leaves the registrar to catch jumps; "
+                                            "odometry/keyframe_evidence.py says why 0)")
     keyframe_check: Literal["async", "sync", "off"] = Field(
         "async", description="tracked: the HD2Reg check at keyframes runs beside the tracking (async: the answer "
                              "lands a few frames later, latency stays the tracking's), inline (sync: "

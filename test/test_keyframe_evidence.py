@@ -40,12 +40,15 @@ def test_a_tracking_jump_is_corrected_when_the_registrar_fits_clearly_better(key
     assert decision.apply and "clearly better" in decision.why
 
 
-def test_a_plausible_drift_is_corrected_half_way(keyframes):
-    # Two estimates of the keyframe motion within a plausible drift of each other: fused, the correction applied
-    # at odometry.keyframe_correction_gain (repeated checks converge on a persistent drift).
+def test_a_plausible_drift_is_kept_by_default_and_fused_at_a_gain(keyframes):
+    # Two estimates of the keyframe motion within a plausible drift of each other: by default the tracking stays;
+    # with odometry.keyframe_correction_gain set, the correction is applied that fraction of the way.
     old, new, truth = keyframes
-    decision = judge_correction(old, new, truth, offset(truth, [0.0, 0.3, 0.0]), LIMITS)
-    assert decision.apply and decision.gain == Config().odometry.keyframe_correction_gain == 0.5
+    kept = judge_correction(old, new, truth, offset(truth, [0.0, 0.3, 0.0]), LIMITS)
+    assert not kept.apply and "within a plausible drift: tracking kept" in kept.why
+    half = CorrectionLimits.of(Config().with_overrides({"odometry.keyframe_correction_gain": 0.5}).odometry)
+    decision = judge_correction(old, new, truth, offset(truth, [0.0, 0.3, 0.0]), half)
+    assert decision.apply and decision.gain == 0.5
     assert decision.why == "re-anchored 50% of the way to the registrar's 0.30 m / 0.00 deg"
 
 

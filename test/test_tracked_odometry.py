@@ -132,9 +132,9 @@ def test_a_planted_wrong_keyframe_correction_is_not_applied(world):
 
 def test_a_small_right_correction_is_applied_and_told_by_the_step(world):
     # The tracking is pushed 0.25 m sideways once (a scan mis-registered inside the gate's tolerance); the next
-    # keyframe check, right, is within a plausible drift: half of it applied (odometry.keyframe_correction_gain),
-    # counted with its size, and the step that follows says it was corrected.
-    cfg = config(**{"odometry.keyframe_distance_m": 4.0})
+    # keyframe check, right, is within a plausible drift: with odometry.keyframe_correction_gain 0.5 half of it
+    # is applied, counted with its size, and the step that follows says it was corrected.
+    cfg = config(**{"odometry.keyframe_distance_m": 4.0, "odometry.keyframe_correction_gain": 0.5})
     odom = TrackedOdometry(GroundTruthRegistrar(world, cfg), cfg)
     _, poses, stamps = world
     steps = {}

@@ -11,10 +11,13 @@ undulating terrain: four such corrections, each published as a jump). So the two
 - within a plausible tracking drift (``|R - M|`` within three results' noise, 3x ``base_translation_m`` /
   ``base_rotation_deg``, plus ``keyframe_correction_max_pct`` % of the keyframes' distance in translation and
   ``keyframe_correction_max_deg_per_m`` per metre in rotation: local-map tracking drifts about 1 % on the
-  benchmark's drives) they are fused: ``keyframe_correction_gain`` of the way from M to R (neither is right by
-  rank: on a static town the registrar removes the tracking's drift, on relief with a sparse sensor its pitch is
-  the worse of the two; repeated checks converge on a persistent drift, a single bad one moves the track half as
-  far); unless the tracked pose fits the pair clearly better (``Fit.clearly_better_than``), then M stays;
+  benchmark's drives) they may be fused, ``keyframe_correction_gain`` of the way from M to R, unless the tracked
+  pose fits the pair clearly better (``Fit.clearly_better_than``). The default gain is 0: M stays. Neither is
+  right by rank: on a static town the registrar's keyframe motion removed the tracking's drift, on relief with a
+  sparse sensor its pitch was the worse of the two, and on held-out development drives (seeds 1001 static HDL-64,
+  1002 traffic + relief VLP-32) gains 0 / 0.5 / 1 gave drifts 0.15 / 0.20 / 0.30 % and 0.28 / 0.23 / 0.34 %;
+  a gain of 0.5 also moved a benchmark drive's keyframes so that a re-localisation across its 2 s hole went
+  wrong (docs/BENCHMARKS.md keeps the default's figures);
 - beyond it, R is applied in full only when it fits clearly better: a tracking that jumped (a kidnapped or
   mis-stamped scan that ICP absorbed) is caught, a registrar result off by a metre in z on relief is not applied.
   The nearest-neighbour score cannot rank poses a few tenths of a degree apart (the registrar's GICP is finer),
@@ -125,4 +128,7 @@ def judge_correction(old_xyz: np.ndarray, new_xyz: np.ndarray, registrar: np.nda
         return Decision(False, f"registrar off the tracking by {size} and the tracking fits the keyframes clearly "
                                f"better ({_vs(by_registrar, by_tracking)}): tracking kept", dev_m, dev_deg)
     gain = limits.gain
+    if gain <= 0.0:
+        return Decision(False, f"registrar off the tracking by {size}, within a plausible drift: tracking kept "
+                               f"(keyframe_correction_gain 0)", dev_m, dev_deg, 0.0)
     return Decision(True, f"re-anchored {gain:.0%} of the way to the registrar's {size}", dev_m, dev_deg, gain)

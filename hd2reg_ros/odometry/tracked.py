@@ -33,9 +33,9 @@ Keyframes (every ``keyframe_distance_m`` of travel, ``keyframe_rotation_deg`` of
 ``keyframe_interval_sec``): the registrar registers the new keyframe onto the previous one and compares with the
 tracked motion between them. Neither side is trusted by rank (:mod:`.keyframe_evidence`): within a plausible
 drift (3x ``base_translation_m`` / ``base_rotation_deg`` plus ``keyframe_correction_max_pct`` % of the keyframes'
-distance, ``keyframe_correction_max_deg_per_m``) the two are fused, ``keyframe_correction_gain`` of the way to the
-registrar's, unless the tracked motion fits the keyframe pair clearly better; beyond it the registrar's applies only
-when it fits clearly better (a jump the tracking absorbed). Applied, the keyframe re-anchors, moving the current
+distance, ``keyframe_correction_max_deg_per_m``) the two are fused ``keyframe_correction_gain`` of the way to the
+registrar's (default 0: the tracking stays), unless the tracked motion fits the keyframe pair clearly better;
+beyond it the registrar's applies only when it fits clearly better (a jump the tracking absorbed). Applied, the keyframe re-anchors, moving the current
 pose and the map by the same rigid correction, and the next published step says so (``OdometryStep.correction``);
 refused, nothing changes and the next step's reason tells why. Disagreements beyond three results' noise,
 corrections (with the largest size) and refusals are counted; a failed check is counted and changes nothing.
