@@ -327,7 +327,8 @@ class AcceptanceConfig(_Section):
     object_max_extent_m: float = Field(8.0, ge=0.0, description="both backends: free-space violations that form "
                                        "a cluster no wider than this (and no taller than object_max_height_m) are "
                                        "set aside as an object that moved between the scans (a car, a cyclist, "
-                                       "a pedestrian) before the free-space test; 0: every violation counts [m]")
+                                       "a pedestrian) before the free-space test of a call without a prior; 0: "
+                                       "every violation counts [m]")
     object_max_height_m: float = Field(3.5, ge=0.0, description="both backends: the height of such an object "
                                        "(a bus or a van; poles and trees are taller) [m]")
 

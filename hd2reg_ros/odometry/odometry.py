@@ -232,7 +232,8 @@ class Odometry(FrameTracker):
         self._prepared_waiting = self._waiting
         self.counters["registrar_calls"] += 1
         result = self.registrar.register_prepared(prepared, anchor.prepared,
-                                                  predicted if c.use_prior_as_initial_guess else None)
+                                                  predicted if c.use_prior_as_initial_guess and self.motion.known
+                                                  else None)  # no velocity yet: no prior to give
         tol = self.motion.tolerance(c, anchor.stamp_ns, dt)
         refuted = ""
         if self._candidate is not None:

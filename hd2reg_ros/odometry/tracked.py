@@ -257,7 +257,8 @@ class TrackedOdometry(FrameTracker):
         predicted = T_last @ pred_rel
         kf = self._target()
         with self._lock:
-            guess = invert(kf.T_world) @ predicted if c.use_prior_as_initial_guess else None
+            # No velocity yet (the first motion of frames far apart): the prediction is the identity, no prior.
+            guess = invert(kf.T_world) @ predicted if c.use_prior_as_initial_guess and self.motion.known else None
             prepared = self.registrar.prepare(xyz)
             result = self.registrar.register_prepared(prepared, kf.prepared, guess)
         self.counters["registrar_calls"] += 1

@@ -195,8 +195,12 @@ class ObjectSize:
     max_height_m: float = 0.0  # vertical extent [m]
 
     @classmethod
-    def of(cls, config) -> "ObjectSize":
-        """``config.acceptance``'s object size."""
+    def of(cls, config, with_prior: bool = False) -> "ObjectSize":
+        """``config.acceptance``'s object size; none for calls with a prior (odometry's): there the motion model
+        bridges a refusal, and a re-localisation across a 2 s hole slid 2.7 m along a street of parked cars passed
+        with six car-sized clusters set aside (a static world: nothing had moved)."""
+        if with_prior:
+            return cls()
         return cls(config.acceptance.object_max_extent_m, config.acceptance.object_max_height_m)
 
 

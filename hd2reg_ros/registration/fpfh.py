@@ -111,7 +111,7 @@ class FpfhRegistrar:
         if len(corr):
             src_pts = np.asarray(source.fine.points)[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
             info = point_to_plane_information(src_pts, np.asarray(target.fine.normals)[corr[:, 1]])
-        evidence = self.evidence(source, target, T, start, coarse, best)
+        evidence = self.evidence(source, target, T, start, coarse, best, with_prior=initial_guess is not None)
         kwargs = dict(fitness=float(best.fitness), inlier_rmse=float(best.inlier_rmse), information=info,
                       counts=counts, timings_ms=timings, evidence=evidence.as_dict())
         if best.fitness < c.min_fitness:
@@ -122,7 +122,7 @@ class FpfhRegistrar:
         return RegistrationResult(T_target_source=T, success=True, **kwargs)
 
     def evidence(self, source: FpfhFrame, target: FpfhFrame, T: np.ndarray, start: np.ndarray, coarse,
-                 icp) -> Evidence:
+                 icp, with_prior: bool = False) -> Evidence:
         """The acceptance evidence of a result (``registration/acceptance.py``), on the ICP clouds with a gate of
         two ICP voxels; the coarse stage is the RANSAC (its inlier ratio: RANSAC fitness), the fine stage the ICP
         (ratio: ICP fitness), and coarse-to-final compares the ICP result with the start it refined."""
@@ -133,7 +133,7 @@ class FpfhRegistrar:
         warped = src @ T[:3, :3].T + T[:3, 3]
         normals = np.asarray(source.fine.normals) if source.fine.has_normals() else None
         geo = alignment_evidence(target.tree, warped, 2.0 * c.icp_voxel_size, np.asarray(target.fine.normals),
-                                 normals, T[:3, :3], objects=ObjectSize.of(self.config))
+                                 normals, T[:3, :3], objects=ObjectSize.of(self.config, with_prior))
         deg, m = transform_change(start, T)
         return Evidence(backend=self.name, source_points=len(src), overlap=geo.overlap,
                         overlap_rmse=geo.overlap_rmse, structure_points=geo.structure_points,

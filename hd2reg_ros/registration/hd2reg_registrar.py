@@ -482,7 +482,7 @@ class HD2RegRegistrar:
         warped = transform_points(T, source_surface.points)
         target_normals = target_surface.normals
         geo = alignment_evidence(tree, warped, self.overlap_gate, target_normals, source_surface.normals, T[:3, :3],
-                                 self.workers, ObjectSize.of(self.config))
+                                 self.workers, ObjectSize.of(self.config, with_prior=initial_guess is not None))
         overlap, nn = geo.overlap_mask, geo.nn
         counts["overlap_points"] = int(overlap.sum())
         info = point_to_plane_information(warped[overlap], target_normals[nn[overlap]]) if overlap.sum() >= 6 \
