@@ -106,11 +106,11 @@ class OdometryConfig(_Section):
                                                                  "odometry.keyframe_distance_m=10) [m]")
     keyframe_rotation_deg: float = Field(30.0, gt=0.0, description="tracked: ... or after this rotation [deg]")
     keyframe_interval_sec: float = Field(5.0, gt=0.0, description="tracked: ... or after this time [s]")
-    keyframe_correction_max_pct: float = Field(3.0, ge=0.0, description="tracked: a keyframe check corrects the "
-                                               "tracking only within 3x the base tolerances plus this percentage "
-                                               "of the keyframes' distance (a plausible tracking drift), and only "
-                                               "when its pose fits the keyframe pair at least as well as the "
-                                               "tracked one (odometry/keyframe_evidence.py) [%]")
+    keyframe_correction_max_pct: float = Field(3.0, ge=0.0, description="tracked: a plausible tracking drift "
+                                               "between keyframes is 3x the base tolerances plus this percentage "
+                                               "of their distance; a keyframe check beyond it corrects the "
+                                               "tracking only when its pose fits the keyframe pair clearly better "
+                                               "(odometry/keyframe_evidence.py) [%]")
     keyframe_correction_max_deg_per_m: float = Field(0.05, ge=0.0, description="tracked: ... and this rotation "
                                                      "per metre between the keyframes [deg/m]")
     keyframe_correction_gain: float = Field(0.0, ge=0.0, le=1.0, description="tracked: the fraction of such a "
