@@ -26,6 +26,13 @@ frame), for translation (acceleration bound ``a``) and, with the angular-acceler
 So the tolerance grows with dt only as the bounded acceleration (and the velocity's own noise) allow, and never
 beyond the cap.
 
+Adaptive part (as KISS-ICP adapts its threshold to the model's recent deviations): the tolerance is at least
+``ADAPT_K`` times a running mean of how far the accepted motions departed from their predictions (weight
+``ADAPT_WEIGHT``; each sample clipped to the tolerance it was judged by, so a confirmed large correction does not
+inflate it), and at most ``ADAPT_MAX`` times the formula's value. On a smooth drive the formula dominates and
+nothing changes; on ramps with body vibration (0.7-1.1 deg in 0.1 s where the formula allows 0.65) the frames are
+tracked instead of bridged.
+
 The deskew (:mod:`.deskew`) uses ``deskew_twist``, the twist smoothed over time (weight of a new measurement over
 ``dt``: ``1 - exp(-dt / DESKEW_SMOOTHING_S)``, about one half at 10 Hz), not the last one: a deskew with the last
 frame's velocity closes a loop (its velocity error bends the next sweep, whose registration errs the other way)
@@ -46,6 +53,9 @@ from ..config import OdometryConfig
 from ..geometry.se3 import rotation_angle_deg
 
 DESKEW_SMOOTHING_S = 0.15
+ADAPT_K = 3.0
+ADAPT_WEIGHT = 0.2
+ADAPT_MAX = 2.0
 """Time constant of ``MotionModel.deskew_twist`` (s; module docstring)."""
 
 
@@ -106,6 +116,8 @@ class MotionModel:
         self.t_ref_ns: int | None = None  # midpoint of the interval the twist was measured over
         self.interval_s: float = 0.0  # length of that interval
         self.deskew_twist: np.ndarray | None = None  # the twist smoothed over time, for the deskew
+        self.recent_dev = (0.0, 0.0)  # running mean (m, deg) of accepted motions' departure from the prediction
+        self._formula: tuple[float, float] | None = None
 
     @property
     def known(self) -> bool:
@@ -116,6 +128,12 @@ class MotionModel:
         dt = (t1_ns - t0_ns) * 1e-9
         if dt <= 0.0:
             raise ValueError("an interval must be positive")
+        if self.twist is not None and self._formula is not None:
+            dev_m, dev_deg = deviation(T_motion, self.predict(dt))
+            tol_m, tol_deg = self._formula
+            m, d = self.recent_dev
+            self.recent_dev = ((1 - ADAPT_WEIGHT) * m + ADAPT_WEIGHT * min(dev_m, tol_m),
+                               (1 - ADAPT_WEIGHT) * d + ADAPT_WEIGHT * min(dev_deg, tol_deg))
         self.twist = se3_log(T_motion) / dt
         self.t_ref_ns = (t0_ns + t1_ns) // 2
         self.interval_s = dt
@@ -154,6 +172,9 @@ class MotionModel:
         noise = 1.0 + dt / max(self.interval_s, 1e-3)
         dev_m = min(c.base_translation_m * noise + c.max_accel_mps2 * growth, c.max_deviation_m)
         dev_deg = min(c.base_rotation_deg * noise + c.max_angular_accel_dps2 * growth, c.max_deviation_deg)
+        self._formula = (dev_m, dev_deg)  # what the next accepted motion was judged by (its sample's clip)
+        dev_m = min(max(dev_m, ADAPT_K * self.recent_dev[0]), ADAPT_MAX * dev_m, c.max_deviation_m)
+        dev_deg = min(max(dev_deg, ADAPT_K * self.recent_dev[1]), ADAPT_MAX * dev_deg, c.max_deviation_deg)
         return Tolerance(dt, dev_m, dev_deg, max_m, max_deg)
 
     @staticmethod
