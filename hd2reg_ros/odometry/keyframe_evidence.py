@@ -13,11 +13,9 @@ undulating terrain: four such corrections, each published as a jump). So the two
   ``keyframe_correction_max_deg_per_m`` per metre in rotation: local-map tracking drifts about 1 % on the
   benchmark's drives) they may be fused, ``keyframe_correction_gain`` of the way from M to R, unless the tracked
   pose fits the pair clearly better (``Fit.clearly_better_than``). The default gain is 0: M stays. Neither is
-  right by rank: on a static town the registrar's keyframe motion removed the tracking's drift, on relief with a
-  sparse sensor its pitch was the worse of the two, and on held-out development drives (seeds 1001 static HDL-64,
-  1002 traffic + relief VLP-32) gains 0 / 0.5 / 1 gave drifts 0.15 / 0.20 / 0.30 % and 0.28 / 0.23 / 0.34 %;
-  a gain of 0.5 also moved a benchmark drive's keyframes so that a re-localisation across its 2 s hole went
-  wrong (docs/BENCHMARKS.md keeps the default's figures);
+  right by rank: on a static town the registrar's keyframe motion removes the tracking's drift, on relief with a
+  sparse sensor its pitch can be the worse of the two, and a fused track moves the keyframes the global path
+  registers onto (docs/BENCHMARKS.md holds the default's figures);
 - beyond it, R is applied in full only when it fits clearly better: a tracking that jumped (a kidnapped or
   mis-stamped scan that ICP absorbed) is caught, a registrar result off by a metre in z on relief is not applied.
   The nearest-neighbour score cannot rank poses a few tenths of a degree apart (the registrar's GICP is finer),

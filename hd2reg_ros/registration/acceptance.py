@@ -54,13 +54,12 @@ VISIBILITY_MAX_DILATION = 6  # a near voxel covers up to this many bins each sid
 # An object that moved leaves a dense cluster of violations (a car side at 0.3 m voxels: tens of points); a few
 # scattered points are not set aside, they count as before.
 OBJECT_MIN_POINTS = 8
-# Objects that moved are a small part of what two scans of one place share: on the real MulRan keyframes with
-# traffic they held up to 15 % of the visible structure of right poses. When object-sized clusters hold more than
-# this, nothing is set aside (two unrelated scenes of boxes and poles put 55 % there in two box-sized clusters).
+# Objects that moved are a small part of what two scans of one place share; when object-sized clusters hold more
+# than this of the visible structure, nothing is set aside (two unrelated scenes of boxes and poles can put most of
+# their violations in a few box-sized clusters: test_unrelated_scenes_are_rejected_by_fpfh).
 OBJECT_MAX_FRACTION = 0.2
 # ... and only a well-observed overlap sets anything aside: with few visible structure points one object is most
-# of the evidence (two unrelated scenes of car-sized boxes: 232 points, one box 16 % of them; the real MulRan
-# keyframes: 1000-1800; HDL-64 pairs in heavy synthetic traffic: 670-780).
+# of the evidence. Both constants were chosen on the calibration splits of docs/ACCEPTANCE.md.
 OBJECT_MIN_VISIBLE_POINTS = 500
 # An object stands on the ground: its bottom within this of the lowest ground point within the pad around it.
 OBJECT_MAX_LIFT_M = 1.0
